@@ -217,7 +217,7 @@ def simulate(sim: Simulation, key) -> Trajectory:
 
     def step(carry, k):
         x, cstate, u_prev, dv, ti, tv = carry
-        t = k * dt
+        t = k.astype(dtype) * dt
         kk = jax.random.fold_in(key, k)
         meas = measure(x, sim.D, sim.noise, kk, t)
         force, torque, cstate_new = sim.controller(meas, cstate, sim.params)
@@ -243,13 +243,15 @@ def simulate(sim: Simulation, key) -> Trajectory:
         return (x_new, cstate_new, u, dv, ti, tv), rec
 
     def block(carry, kb):
-        ks = kb * sim.save_every + jnp.arange(sim.save_every)
-        carry, recs = jax.lax.scan(step, carry, ks.astype(dtype))
+        ks = kb * sim.save_every + jnp.arange(sim.save_every, dtype=jnp.int32)
+        carry, recs = jax.lax.scan(step, carry, ks)
         return carry, jax.tree.map(lambda r: r[0], recs)
 
     n_blocks = sim.n_steps // sim.save_every
     carry0 = (sim.x0, cstate0, jnp.zeros(6, dtype), zero, zero, zero)
-    (xf, _, _, dv, ti, tv), recs = jax.lax.scan(block, carry0, jnp.arange(n_blocks))
+    (xf, _, _, dv, ti, tv), recs = jax.lax.scan(
+        block, carry0, jnp.arange(n_blocks, dtype=jnp.int32)
+    )
     final_rho = error_twist(xf.rel, sim.D)
     return Trajectory(
         *recs,

@@ -53,11 +53,13 @@ __all__ = [
     "NoiseConfig",
     "MismatchConfig",
     "SimConfig",
+    "DispersionConfig",
     "Scenario",
     "DISTURBANCE_KINDS",
     "SOLVERS",
     "DTYPES",
     "MODES",
+    "POSE_DISPERSIONS",
     "PAPER_TARGET_INERTIA",
 ]
 
@@ -74,6 +76,7 @@ DISTURBANCE_KINDS = ("none", "sinusoid", "constant", "random")
 SOLVERS = ("euler", "heun", "midpoint", "ralston", "bosh3", "rk4", "tsit5", "dopri5", "dopri8")
 DTYPES = ("float64", "float32")
 MODES = ("sampled", "continuous")
+POSE_DISPERSIONS = ("none", "gaussian", "gaussian_cov", "uniform")
 
 #: The paper's target inertia (kg m^2). Nonphysical: 150 > 50 + 50.
 PAPER_TARGET_INERTIA = ((150.0, 0.0, 0.0), (0.0, 50.0, 0.0), (0.0, 0.0, 50.0))
@@ -332,6 +335,18 @@ def _check_cov(v: Any, obj: Any, path: str) -> str | None:
 
 def _check_horizon(v: float, obj: Any, path: str) -> str | None:
     return None if v >= obj.dt else f"sim.dt = {obj.dt!r}"
+
+
+def _check_interval(v: Any, obj: Any, path: str) -> str | None:
+    return None if v[0] <= v[1] else f"lo = {v[0]!r} > hi = {v[1]!r}"
+
+
+def _check_above(other: str) -> _Check:
+    def check(v: float, obj: Any, path: str) -> str | None:
+        lo = getattr(obj, other)
+        return None if v > lo else f"{obj.section}.{other} = {lo!r}"
+
+    return check
 
 
 _INERTIA_RULE = (
@@ -641,6 +656,156 @@ class SimConfig(_Section):
     )
 
 
+_DEG5 = math.radians(5.0)
+_DEG10 = math.radians(10.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class DispersionConfig(_Section):
+    """Monte Carlo dispersions about the nominal scenario and the criteria of its statistics.
+
+    Rollout i perturbs the nominal initial pose on the right (chaser body frame),
+    h_0 = h_nom exp(hat(xi)), xi = [rotation (rad); translation (m)]; adds Gaussian noise to
+    the nominal relative twist; scales the controller's nominal chaser mass and inertia by
+    mismatch.*_factor * U(1 - spread, 1 + spread); multiplies the disturbance amplitude by
+    U(disturbance_scale) and adds U(disturbance_phase) to its phase (the random kind also gets
+    its own key). Measurement noise is switched by [noise]. See ``rvdjax.montecarlo``.
+    """
+
+    section: ClassVar[str] = "dispersion"
+    pose: str = _field(
+        "gaussian",
+        "str",
+        "",
+        "initial pose dispersion: none, gaussian (pose_std), gaussian_cov (pose_cov) or "
+        "uniform (pose_half_width)",
+        choices=POSE_DISPERSIONS,
+    )
+    pose_std: tuple[float, ...] = _field(
+        (_DEG5,) * 3 + (1.0,) * 3,
+        "vector",
+        "rad, m",
+        "per-axis standard deviation of xi, rotation first (pose = gaussian)",
+        size=6,
+        range=_NONNEG,
+    )
+    pose_cov: tuple[tuple[float, ...], ...] = _field(
+        _diag(*(_DEG5**2,) * 3, 1.0, 1.0, 1.0),
+        "matrix",
+        "rad^2, m^2",
+        "covariance of xi, rotation first (pose = gaussian_cov)",
+        size=6,
+        rule=_COV_RULE,
+        check=_check_cov,
+    )
+    pose_half_width: tuple[float, ...] = _field(
+        (_DEG10,) * 3 + (2.0,) * 3,
+        "vector",
+        "rad, m",
+        "half-widths of the box xi ~ U(-w, w), rotation first (pose = uniform)",
+        size=6,
+        range=_NONNEG,
+    )
+    twist_std: tuple[float, ...] = _field(
+        (0.005,) * 3 + (0.05,) * 3,
+        "vector",
+        "rad/s, m/s",
+        "standard deviation of the Gaussian added to the initial relative twist sigma "
+        "(chaser body frame, rotation first; 0: none)",
+        size=6,
+        range=_NONNEG,
+    )
+    mass_spread: float = _field(
+        0.1,
+        "float",
+        "-",
+        "nominal chaser mass factor mismatch.mass_factor * U(1 - spread, 1 + spread)",
+        range=_Range(0.0, 1.0, lo_incl=True),
+    )
+    inertia_spread: float = _field(
+        0.1,
+        "float",
+        "-",
+        "nominal chaser inertia factor mismatch.inertia_factor * U(1 - spread, 1 + spread)",
+        range=_Range(0.0, 1.0, lo_incl=True),
+    )
+    disturbance_scale: tuple[float, ...] = _field(
+        (0.5, 1.5),
+        "vector",
+        "-",
+        "[lo, hi]: disturbance amplitude multiplied by U(lo, hi)",
+        size=2,
+        range=_NONNEG,
+        rule="lo <= hi",
+        check=_check_interval,
+    )
+    disturbance_phase: tuple[float, ...] = _field(
+        (0.0, 2.0 * math.pi),
+        "vector",
+        "rad",
+        "[lo, hi]: U(lo, hi) added to the disturbance phase",
+        size=2,
+        range=_FINITE,
+        rule="lo <= hi",
+        check=_check_interval,
+    )
+    dock_position: float = _field(
+        0.05, "float", "m", "docked: final port position error below this", range=_POS
+    )
+    dock_attitude: float = _field(
+        0.01, "float", "rad", "docked: final attitude error below this", range=_POS
+    )
+    settle_position: float = _field(
+        0.1,
+        "float",
+        "m",
+        "settling time: last recorded time the port position error exceeds this",
+        range=_POS,
+    )
+    settle_attitude: float = _field(
+        0.05,
+        "float",
+        "rad",
+        "settling time: last recorded time the attitude error exceeds this",
+        range=_POS,
+    )
+    reach_threshold: float = _field(
+        1.5,
+        "float",
+        "-",
+        "reaching time: last recorded time max_i |s_i| (controller's s) exceeds this",
+        range=_POS,
+    )
+    diverged_position: float = _field(
+        10.0,
+        "float",
+        "m",
+        "failed (diverged): final port position error above this",
+        range=_POS,
+        rule="diverged_position > dock_position",
+        check=_check_above("dock_position"),
+    )
+    diverged_attitude: float = _field(
+        0.5,
+        "float",
+        "rad",
+        "failed (diverged): final attitude error above this",
+        range=_POS,
+        rule="diverged_attitude > dock_attitude",
+        check=_check_above("dock_attitude"),
+    )
+    trajectory: bool = _field(
+        True, "bool", "", "store a decimated trajectory per rollout (for the envelope plot)"
+    )
+    trajectory_every: int = _field(
+        10,
+        "int",
+        "",
+        "decimation of the stored trajectory: every k-th recorded sample",
+        range=_Range(lo=1, lo_incl=True),
+    )
+
+
 # --------------------------------------------------------------------------------------------
 # TOML writer (for this schema: bool, int, float, str, vectors and matrices of floats)
 # --------------------------------------------------------------------------------------------
@@ -712,6 +877,7 @@ class Scenario:
     noise: NoiseConfig = _section_field(NoiseConfig)
     mismatch: MismatchConfig = _section_field(MismatchConfig)
     sim: SimConfig = _section_field(SimConfig)
+    dispersion: DispersionConfig = _section_field(DispersionConfig)
 
     def __post_init__(self) -> None:
         for name, cls in _SECTIONS.items():
