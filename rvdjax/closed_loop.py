@@ -183,9 +183,14 @@ def _dynamics(sim: Simulation, x: PlantState, t, wrench_c):
     return r_dot, v_dot, wt_dot, sigma_dot
 
 
-def _advance(sim: Simulation, x, t0, wrench, meas_noise_key, cstate):
-    """Integrate one control period ``[t0, t0 + dt]``."""
-    h = sim.dt / sim.substeps
+def _advance(sim: Simulation, x, t0, t1, wrench, meas_noise_key, cstate):
+    """Integrate one control period ``[t0, t1]``.
+
+    Step ends are computed so that each step starts exactly where the previous one ended
+    (``t0 + (t1 - t0) j / n``): in float32, ``t + h`` and the next sample time ``(k+1) dt``
+    differ by an ulp, which would otherwise make every period ~2e-4 too long near t = 100 s.
+    """
+    n = sim.substeps
 
     if sim.mode == "sampled":
 
@@ -200,10 +205,11 @@ def _advance(sim: Simulation, x, t0, wrench, meas_noise_key, cstate):
             return _dynamics(sim, xs, t, jnp.concatenate([m, f]))
 
     def sub(xs, j):
-        ts = t0 + j * h
-        return group_step(vf, xs, ts, ts + h, None, sim.solver), None
+        ta = t0 + (t1 - t0) * j / n
+        tb = jnp.where(j == n - 1, t1, t0 + (t1 - t0) * (j + 1) / n)
+        return group_step(vf, xs, ta, tb, None, sim.solver), None
 
-    x, _ = jax.lax.scan(sub, x, jnp.arange(sim.substeps, dtype=h.dtype))
+    x, _ = jax.lax.scan(sub, x, jnp.arange(n, dtype=t0.dtype))
     return x
 
 
@@ -222,7 +228,7 @@ def simulate(sim: Simulation, key) -> Trajectory:
         meas = measure(x, sim.D, sim.noise, kk, t)
         force, torque, cstate_new = sim.controller(meas, cstate, sim.params)
         u = jnp.concatenate([torque, force])
-        x_new = _advance(sim, x, t, u, kk, cstate)
+        x_new = _advance(sim, x, t, (k + 1).astype(dtype) * dt, u, kk, cstate)
         du = jnp.sum(jnp.abs(u - u_prev))
         tv = tv + jnp.where((k > 0) & (t >= sim.chatter_start), du, zero)
         dv = dv + jnp.linalg.norm(force) / sim.plant.chaser.mass * dt

@@ -129,6 +129,7 @@ def group_step(
         )
 
     dtype = state.rel.sigma.dtype
+    t0, t1 = jnp.asarray(t0, dtype), jnp.asarray(t1, dtype)
     y0 = _Local(
         state.target.r,
         state.target.v,
