@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib
 import json
 import math
 import os
@@ -393,9 +394,21 @@ def _cmd_simulate(args) -> int:
 # -------------------------------------------------------------------------------- main
 
 #: Subcommand name -> builder ``f(subparsers)`` that adds it (sets ``func`` as default).
+def _from_module(name: str) -> Callable:
+    """Builder that imports ``rvdjax.<name>`` and calls its ``register_cli(subparsers)``."""
+
+    def build(sub):
+        return importlib.import_module(f"rvdjax.{name}").register_cli(sub)
+
+    return build
+
+
 COMMANDS: dict[str, Callable] = {
     "config": _add_config,
     "simulate": _add_simulate,
+    "montecarlo": _from_module("montecarlo"),
+    "compare": _from_module("compare"),
+    "bench": _from_module("bench"),
 }
 
 
