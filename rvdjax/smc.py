@@ -21,8 +21,10 @@ Control law (Eq. 18 corrected). With ``sigma_dot = a(x) + I_c^-1 (phi_c + phi_d)
 * The reaching term is multiplied by ``I_c`` so that Eq. 17 holds per component (NOTES 5).
 * The inertia is applied once (NOTES 4).
 * ``Q1`` is singular at ``rho_i = 0`` for ``l1 < 1`` (NOTES 7): we use
-  ``|rho_i|^(l1-1) -> (rho_i^2 + eps^2)^((l1-1)/2)`` with ``eps = q1_epsilon``, smooth and
-  gradient-safe. It only changes the feed-forward of ``d/dt sig^l1(rho)`` inside
+  ``|rho_i|^(l-1) -> (rho_i^2 + eps^2)^((l-1)/2)`` with ``eps = q1_epsilon``, smooth and
+  gradient-safe, for both ``Q1`` and ``Q2`` (for ``Q2`` this only adds
+  ``k2 l2 eps^(l2-1)`` at ``rho_i = 0``, 7.5e-3 at the defaults, and keeps its gradient in
+  ``l2`` finite). It only changes the feed-forward of ``d/dt sig^l(rho)`` inside
   ``|rho_i| < eps``; the surface itself is exact.
 
 Fixed time (Lemma 1 with NOTES 9): each ``s_i`` reaches 0 within
