@@ -60,15 +60,14 @@ def test_exp_log_match_scipy(dtype):
         xl = np_vee(np.real(sla.logm(Te)))
         err_log = max(err_log, np.abs(xb - xl).max() / max(1.0, np.abs(xl).max()))
     assert err_exp <= TOL[dtype], err_exp
-    # logm itself is accurate to ~1e-13 at worst for these angles; the bound is the issue's.
-    assert err_log <= TOL[dtype] * (10 if dtype == jnp.float64 else 1), err_log
+    assert err_log <= TOL[dtype], err_log
 
 
 def test_log_exp_round_trip_and_near_pi():
     rng = np.random.default_rng(2)
     xis = random_twists(200, rng)
     back = np.asarray(log_b(exp_b(jnp.asarray(xis))))
-    assert np.abs(back - xis).max() < 1e-12 * 10
+    assert np.abs(back - xis).max() / max(1.0, np.abs(xis).max()) < 1e-12
     # Near and at pi: the angle is recovered and exp(log(T)) = T (the sign of the axis at
     # exactly pi is a convention).
     axis = rng.normal(size=(50, 3))
