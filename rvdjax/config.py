@@ -54,12 +54,16 @@ __all__ = [
     "MismatchConfig",
     "SimConfig",
     "DispersionConfig",
+    "NNConfig",
+    "TuneConfig",
     "Scenario",
     "DISTURBANCE_KINDS",
     "SOLVERS",
     "DTYPES",
     "MODES",
     "POSE_DISPERSIONS",
+    "TUNE_WHAT",
+    "TUNE_BASELINES",
     "PAPER_TARGET_INERTIA",
 ]
 
@@ -759,21 +763,21 @@ class DispersionConfig(_Section):
         0.1,
         "float",
         "m",
-        "settling time: last recorded time the port position error exceeds this",
+        "settling band of the port position error (settled: stays below it)",
         range=_POS,
     )
     settle_attitude: float = _field(
         0.05,
         "float",
         "rad",
-        "settling time: last recorded time the attitude error exceeds this",
+        "settling band of the attitude error angle (settled: stays below it)",
         range=_POS,
     )
     reach_threshold: float = _field(
-        1.5,
+        0.1,
         "float",
-        "-",
-        "reaching time: last recorded time max_i |s_i| (controller's s) exceeds this",
+        "rad/s, m/s",
+        "reach band: reached when every |s_i| (controller's s) has entered |s_i| < this",
         range=_POS,
     )
     diverged_position: float = _field(
@@ -803,6 +807,255 @@ class DispersionConfig(_Section):
         "",
         "decimation of the stored trajectory: every k-th recorded sample",
         range=_Range(lo=1, lo_incl=True),
+    )
+
+
+def _pair(default: tuple[float, float], unit: str, doc: str) -> Any:
+    return _field(default, "vector", unit, doc + " [rotational, translational]", size=2, range=_POS)
+
+
+@dataclasses.dataclass(frozen=True)
+class NNConfig(_Section):
+    """NN-tuned SMC of Sec. 3.3: networks, online adaptation, offline training (rvdjax.nn).
+
+    The gain network, the estimator (actor) and the critic see 36 features
+    [rho(t), rho(t-1), s(t), s(t-1), phi_s(t), phi_s(t-1)], each mapped by asinh(x / scale)
+    with the scales below; they run every period_steps control periods. Reaching gains are
+    ks = ks0 (floor + (cap - floor) logistic(z0 + u)), exactly ks0 at u = 0. Offline training
+    data: conventional fixed-time SMC rollouts of the [initial] scenario (A) and of scenario B
+    (the scenario_b_* keys), each rollout with constant gains ks0 * gain_spread^U(-1, 1).
+    """
+
+    section: ClassVar[str] = "nn"
+    hidden: int = _field(
+        16,
+        "int",
+        "",
+        "sigmoid units in the hidden layer of each network",
+        range=_Range(lo=1, lo_incl=True),
+    )
+    period_steps: int = _field(
+        10,
+        "int",
+        "",
+        "the networks run (and the gains change) every period_steps control periods",
+        range=_Range(lo=1, lo_incl=True),
+    )
+    rho_scale: tuple[float, ...] = _pair((0.1, 0.2), "rad, m", "feature scale of rho")
+    s_scale: tuple[float, ...] = _pair((0.2, 0.3), "rad/s, m/s", "feature scale of s")
+    phi_scale: tuple[float, ...] = _pair(
+        (0.5, 0.7), "rad/s^2, m/s^2", "feature scale of phi_s and of the commanded acceleration"
+    )
+    gain_floor: float = _field(0.1, "float", "-", "lower bound of ks / ks0", range=_Range(0.0, 1.0))
+    gain_cap: float = _field(3.0, "float", "-", "upper bound of ks / ks0", range=_Range(lo=1.0))
+    alpha: float = _field(
+        1.0, "float", "-", "online learning rate of the momentum update (0: off)", range=_NONNEG
+    )
+    gamma: float = _field(
+        0.5,
+        "float",
+        "-",
+        "momentum rate of the online update",
+        range=_Range(0.0, 1.0, lo_incl=True),
+    )
+    r1: float = _field(1.0, "float", "-", "reward weight of the estimation error", range=_NONNEG)
+    r2: float = _field(0.1, "float", "-", "reward weight of the control effort", range=_NONNEG)
+    discount: float = _field(
+        0.9,
+        "float",
+        "-",
+        "discount factor of the critic's TD error",
+        range=_Range(0.0, 1.0, hi_incl=True),
+    )
+    value_weight: float = _field(
+        0.0,
+        "float",
+        "-",
+        "weight of -V (critic) in the gain network's offline loss (0: the paper's J only)",
+        range=_NONNEG,
+    )
+    gain_reg: float = _field(
+        0.01, "float", "-", "L2 weight on the gain offsets u in the offline loss", range=_NONNEG
+    )
+    train_rollouts: int = _field(
+        16, "int", "", "training rollouts per scenario", range=_Range(lo=1, lo_incl=True)
+    )
+    heldout_rollouts: int = _field(
+        4, "int", "", "held-out rollouts per scenario", range=_Range(lo=1, lo_incl=True)
+    )
+    train_steps: int = _field(
+        2000, "int", "", "optimizer steps per network", range=_Range(lo=1, lo_incl=True)
+    )
+    learning_rate: float = _field(3e-3, "float", "-", "Adam learning rate", range=_POS)
+    gain_spread: float = _field(
+        2.0,
+        "float",
+        "-",
+        "dataset gains ks0 * gain_spread^U(-1, 1), per rollout and axis",
+        range=_Range(lo=1.0, lo_incl=True),
+    )
+    seed: int = _field(
+        0, "int", "", "seed of initialisation and data", range=_Range(lo=0, lo_incl=True)
+    )
+    scenario_b_position: tuple[float, ...] = _vec3(
+        (-30.0, 40.0, -20.0), "m", "scenario B: initial.position"
+    )
+    scenario_b_velocity: tuple[float, ...] = _vec3(
+        (-0.4, 0.3, 0.5), "m/s", "scenario B: initial.velocity"
+    )
+    scenario_b_attitude_error_rotvec_deg: tuple[float, ...] = _vec3(
+        (60.0, -50.0, 40.0), "deg", "scenario B: initial.attitude_error_rotvec_deg (88 deg)"
+    )
+    scenario_b_omega_rel: tuple[float, ...] = _vec3(
+        (-0.015, 0.01, 0.02), "rad/s", "scenario B: initial.omega_rel"
+    )
+
+
+TUNE_WHAT = ("gains", "network")
+TUNE_BASELINES = ("cmaes", "random")
+
+
+def _weight(default: float, unit: str, doc: str) -> Any:
+    return _field(default, "float", unit, "objective weight of " + doc, range=_NONNEG)
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneConfig(_Section):
+    """Differentiable controller tuning (rvdjax.tune): objective, optimiser, budget, baseline.
+
+    Objective of one Monte Carlo rollout ([dispersion] draws, [noise] on as configured):
+    J = weight_position int |port error| dt + weight_attitude int angle dt
+    + weight_delta_v delta_v + weight_torque_impulse torque_impulse
+    + weight_chattering chattering
+    + weight_limit int sum_i [max(0, |F_i| / force_limit - 1) + max(0, |M_i| / torque_limit - 1)] dt
+    (integrals over the recorded samples, every control period, or every record_every in
+    training; delta_v, torque_impulse and chattering at full rate, see rvdjax.closed_loop).
+    Adam minimises the batch mean of J divided by its initial validation value.
+    """
+
+    section: ClassVar[str] = "tune"
+    what: str = _field(
+        "gains",
+        "str",
+        "",
+        "what is tuned: the static SMC gains, or the gain network of the NN-tuned SMC",
+        choices=TUNE_WHAT,
+    )
+    weight_position: float = _weight(1.0, "1/(m s)", "the integral of the port position error")
+    weight_attitude: float = _weight(10.0, "1/(rad s)", "the integral of the attitude error angle")
+    weight_delta_v: float = _weight(0.1, "s/m", "delta-V")
+    weight_torque_impulse: float = _weight(0.01, "1/(N m s)", "the torque impulse")
+    weight_chattering: float = _weight(
+        1e-4, "s/N or s/(N m)", "chattering (total variation of the control per second)"
+    )
+    weight_limit: float = _weight(1.0, "1/s", "the integral of the relative actuator excess")
+    force_limit: float = _field(
+        500.0,
+        "float",
+        "N",
+        "per-axis force above which the objective penalises (inf: no penalty)",
+        range=_Range(lo=0.0, allow_inf=True),
+    )
+    torque_limit: float = _field(
+        100.0,
+        "float",
+        "N m",
+        "per-axis torque above which the objective penalises (inf: no penalty)",
+        range=_Range(lo=0.0, allow_inf=True),
+    )
+    steps: int = _field(
+        200, "int", "", "optimizer steps (gradient tuning)", range=_Range(lo=1, lo_incl=True)
+    )
+    batch: int = _field(
+        32, "int", "", "Monte Carlo rollouts per optimizer step", range=_Range(lo=1, lo_incl=True)
+    )
+    learning_rate: float = _field(
+        0.05, "float", "-", "Adam learning rate (free parameters, normalised objective)", range=_POS
+    )
+    clip_norm: float = _field(
+        1.0,
+        "float",
+        "-",
+        "clip_by_global_norm threshold on the gradient of the normalised objective",
+        range=_POS,
+    )
+    horizon: float = _field(
+        0.0,
+        "float",
+        "s",
+        "training horizon (truncated if < sim.horizon; 0: sim.horizon); validation and test "
+        "always use sim.horizon",
+        range=_NONNEG,
+    )
+    record_every: int = _field(
+        1,
+        "int",
+        "",
+        "training objective sampled (and rollouts checkpointed in blocks) every k control "
+        "periods: 1 is exact, k > 1 stores n/k + k instead of n carries but samples the "
+        "error and limit integrals coarsely (0: the divisor of n nearest sqrt(n)); "
+        "validation and test always sample every period",
+        range=_Range(lo=0, lo_incl=True),
+    )
+    checkpoint: bool = _field(
+        True, "bool", "", "rematerialise the rollout under the gradient (bounded memory)"
+    )
+    validation_rollouts: int = _field(
+        128, "int", "", "held-out validation rollouts", range=_Range(lo=1, lo_incl=True)
+    )
+    validate_every: int = _field(
+        10, "int", "", "validate every k optimizer steps", range=_Range(lo=1, lo_incl=True)
+    )
+    patience: int = _field(
+        5,
+        "int",
+        "",
+        "early stopping after this many validations without improvement (0: never)",
+        range=_Range(lo=0, lo_incl=True),
+    )
+    min_delta: float = _field(
+        1e-3,
+        "float",
+        "-",
+        "relative validation improvement that counts for early stopping",
+        range=_NONNEG,
+    )
+    checkpoint_every: int = _field(
+        10,
+        "int",
+        "",
+        "write the resumable checkpoint every k optimizer steps",
+        range=_Range(lo=1, lo_incl=True),
+    )
+    seed: int = _field(
+        1,
+        "int",
+        "",
+        "base seed of the training draws (step j uses rollouts j*batch ... (j+1)*batch-1)",
+        range=_Range(lo=0, lo_incl=True),
+    )
+    validation_seed: int = _field(
+        2, "int", "", "base seed of the validation rollouts", range=_Range(lo=0, lo_incl=True)
+    )
+    test_seed: int = _field(
+        3, "int", "", "base seed of the held-out test rollouts", range=_Range(lo=0, lo_incl=True)
+    )
+    baseline: str = _field(
+        "cmaes",
+        "str",
+        "",
+        "gradient-free baseline at equal rollout budget",
+        choices=TUNE_BASELINES,
+    )
+    population: int = _field(
+        8,
+        "int",
+        "",
+        "baseline candidates per generation (each on the same batch of rollouts)",
+        range=_Range(lo=2, lo_incl=True),
+    )
+    baseline_sigma: float = _field(
+        0.3, "float", "-", "baseline initial step size in the free parameters", range=_POS
     )
 
 
@@ -878,6 +1131,8 @@ class Scenario:
     mismatch: MismatchConfig = _section_field(MismatchConfig)
     sim: SimConfig = _section_field(SimConfig)
     dispersion: DispersionConfig = _section_field(DispersionConfig)
+    nn: NNConfig = _section_field(NNConfig)
+    tune: TuneConfig = _section_field(TuneConfig)
 
     def __post_init__(self) -> None:
         for name, cls in _SECTIONS.items():
