@@ -409,6 +409,7 @@ COMMANDS: dict[str, Callable] = {
     "montecarlo": _from_module("montecarlo"),
     "compare": _from_module("compare"),
     "bench": _from_module("bench"),
+    "tune": _from_module("tune"),
 }
 
 

@@ -119,6 +119,12 @@ class Simulation(eqx.Module):
         n_steps: number of control periods; ``save_every``: record every k-th sample
             (``n_steps`` is a multiple of it); ``substeps``: solver steps per period;
         solver: diffrax solver; mode: ``"sampled"`` or ``"continuous"``.
+        checkpoint: rematerialise under reverse-mode AD (``jax.checkpoint`` on the
+            per-sample step and on each block of ``save_every`` samples): a gradient stores
+            one carry per block plus one per sample of the block being differentiated,
+            ``~ n_steps / save_every + save_every`` carries (``save_every ~ sqrt(n_steps)``:
+            sqrt memory), at the price of recomputing the forward pass twice (once per
+            level). Values are unchanged.
     """
 
     plant: PlantParams
@@ -137,6 +143,7 @@ class Simulation(eqx.Module):
     save_every: int = eqx.field(static=True, default=1)
     substeps: int = eqx.field(static=True, default=1)
     mode: str = eqx.field(static=True, default="sampled")
+    checkpoint: bool = eqx.field(static=True, default=False)
 
 
 class Trajectory(eqx.Module):
@@ -248,15 +255,18 @@ def simulate(sim: Simulation, key) -> Trajectory:
         )
         return (x_new, cstate_new, u, dv, ti, tv), rec
 
+    remat = (lambda f: jax.checkpoint(f, prevent_cse=False)) if sim.checkpoint else (lambda f: f)
+    step_fn = remat(step)
+
     def block(carry, kb):
         ks = kb * sim.save_every + jnp.arange(sim.save_every, dtype=jnp.int32)
-        carry, recs = jax.lax.scan(step, carry, ks)
+        carry, recs = jax.lax.scan(step_fn, carry, ks)
         return carry, jax.tree.map(lambda r: r[0], recs)
 
     n_blocks = sim.n_steps // sim.save_every
     carry0 = (sim.x0, cstate0, jnp.zeros(6, dtype), zero, zero, zero)
     (xf, _, _, dv, ti, tv), recs = jax.lax.scan(
-        block, carry0, jnp.arange(n_blocks, dtype=jnp.int32)
+        remat(block), carry0, jnp.arange(n_blocks, dtype=jnp.int32)
     )
     final_rho = error_twist(xf.rel, sim.D)
     return Trajectory(

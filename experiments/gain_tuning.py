@@ -1,0 +1,364 @@
+"""Gain tuning by gradients through whole noisy trajectories vs the alternatives (issue 7).
+
+On one held-out Monte Carlo set (``tune.test_seed``, ``--n`` rollouts, >= 1000 in full mode;
+the paper scenario's dispersions and noise), compare
+
+1. the default gains (``[controller]``),
+2. the paper's NN-tuned SMC (networks trained offline by ``rvdjax.nn.train``),
+3. gradient-tuned static gains (``rvdjax.tune``, Adam through whole rollouts),
+4. the gradient-tuned gain network (starting from 2.),
+5. the gradient-free baseline (``tune.baseline``: CMA-ES or random search) on the static
+   gains, at the same training-rollout budget as 3.,
+
+on the tuning objective (full-rate quadrature, full horizon), its paired change against the
+default gains (same rollouts), the success rate, settling-time percentiles, delta-V and
+chattering. Writes ``table.md``, ``results.json`` and ``objective_vs_rollouts.png`` (the
+validation objective of each tuning run against the training rollouts it spent) into
+``--out``; every tuning run keeps its own resumable directory there, so a rerun continues.
+
+Options: ``--quick`` (``rvdjax.tune.quick_overrides`` and 64 test rollouts), ``--memory``
+(XLA's peak-memory estimate of one gradient step of ``--memory-batch`` rollouts at several
+horizons, with and without checkpointing, and one measured run at the default horizon),
+``--gradient-horizons`` (norm and spread of the per-rollout gradient at several training
+horizons: do full-horizon gradients explode?), ``--skip-network``, ``--only-measurements``.
+
+    python experiments/gain_tuning.py --quick --out out/gain_tuning_quick
+    python experiments/gain_tuning.py --out out/gain_tuning           # full (slow on a CPU)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+
+from rvdjax import montecarlo, tune
+from rvdjax.config import Scenario
+
+
+def _stat_line(x: np.ndarray) -> dict:
+    x = np.asarray(x, np.float64)
+    ok = np.isfinite(x)
+    if not ok.all():
+        return {"mean": math.inf, "stderr": None, "n_nonfinite": int((~ok).sum())}
+    return {
+        "mean": float(x.mean()),
+        "std": float(x.std(ddof=1)) if x.size > 1 else 0.0,
+        "stderr": float(x.std(ddof=1) / math.sqrt(x.size)) if x.size > 1 else 0.0,
+        "n_nonfinite": 0,
+    }
+
+
+def _evaluate(scn, what, nets, theta, n, chunk):
+    """Test-set evaluation at full rate (objective quadrature and metrics every period)."""
+    problem = tune.make_problem(scn, what, nets, record_every=1, checkpoint=False)
+    t0 = time.perf_counter()
+    res = tune.evaluate(problem, theta, scn.tune.test_seed, n, chunk=chunk)
+    res["_wall_s"] = time.perf_counter() - t0
+    return res
+
+
+def _row(name, res, base, disp, extra):
+    summ = montecarlo.summarize(res, disp)
+    st = summ["stats"]
+    d = np.asarray(res["objective"], np.float64) - np.asarray(base["objective"], np.float64)
+    row = {
+        "method": name,
+        "objective": _stat_line(res["objective"]),
+        "change_vs_default": _stat_line(d),
+        "fraction_improved_vs_default": float(np.mean(d < 0)) if np.isfinite(d).all() else None,
+        "terms_mean": dict(zip(tune.TERMS, np.mean(res["terms"], axis=0).tolist(), strict=True)),
+        "success_rate": summ["success_rate"],
+        "n_failed": summ["n_failed"],
+        "settling_time": {k: st["settling_time"][k] for k in ("p5", "p50", "p95")},
+        "n_not_settled": st["settling_time"]["n_not_settled"],
+        "delta_v": {k: st["delta_v"][k] for k in ("p5", "p50", "p95")},
+        "chattering": {k: st["chattering"][k] for k in ("p5", "p50", "p95")},
+        "max_force_p95": st["max_force"]["p95"],
+        "eval_wall_s": res["_wall_s"],
+    }
+    row.update(extra)
+    return row
+
+
+def _fmt(x, p=4):
+    return "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.{p}g}"
+
+
+def _markdown(rows, n, scn) -> str:
+    lines = [
+        f"Held-out Monte Carlo set: {n} rollouts (seed {scn.tune.test_seed}), horizon "
+        f"{scn.sim.horizon:g} s, dt {scn.sim.dt:g} s, noise pose={scn.noise.pose}. Objective: "
+        "rvdjax.tune (full-rate quadrature), mean +- standard error; change: paired, same "
+        "rollouts as the default gains.",
+        "",
+        "| method | objective | change vs default | improved | success | settling p50 / p95 "
+        "(s) | delta-V p50 (m/s) | chattering p50 | training rollouts | tuning wall (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        o, c = r["objective"], r["change_vs_default"]
+        st = r["settling_time"]
+        lines.append(
+            f"| {r['method']} | {_fmt(o['mean'])} +- {_fmt(o.get('stderr'), 2)} | "
+            f"{_fmt(c['mean'])} +- {_fmt(c.get('stderr'), 2)} | "
+            f"{_fmt(r['fraction_improved_vs_default'], 3)} | {_fmt(r['success_rate'], 3)} | "
+            f"{_fmt(st['p50'], 3)} / {_fmt(st['p95'], 3)} | {_fmt(r['delta_v']['p50'])} | "
+            f"{_fmt(r['chattering']['p50'])} | {r.get('training_rollouts', 0)} | "
+            f"{_fmt(r.get('tuning_wall_s'), 3)} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _plot(curves, hlines, path):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7.0, 4.2), dpi=120)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    for name, hist in curves.items():
+        va = [r for r in hist["validation"] if r.get("objective") is not None]
+        x = np.asarray([r["rollouts"] for r in va], float)
+        y = np.asarray([r["objective"] for r in va], float)
+        e = np.asarray([r.get("stderr") or 0.0 for r in va], float)
+        ax.errorbar(x, y, yerr=e, fmt="o-", ms=3, capsize=2, label=name)
+    for i, (name, v) in enumerate(hlines.items()):
+        ax.axhline(v, ls=["--", ":", "-."][i % 3], color="0.4", lw=1, label=name)
+    ax.set_xlabel("training rollouts spent")
+    ax.set_ylabel("validation objective (mean)")
+    ax.set_title("objective vs rollouts (validation set)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.savefig(path)
+
+
+def compare(scn: Scenario, out: Path, n: int, chunk: int, skip_network: bool, quiet: bool):
+    disp = scn.dispersion
+    rows, curves, hlines = [], {}, {}
+    t = scn.tune
+
+    def log(msg):
+        if not quiet:
+            print(f"gain_tuning: {msg}", file=sys.stderr, flush=True)
+
+    base_problem = tune.make_problem(scn, "gains")
+    theta0 = tune.initial_theta(base_problem)
+    log(f"evaluating the default gains on {n} held-out rollouts")
+    base = _evaluate(scn, "gains", None, theta0, n, chunk)
+    rows.append(_row("default gains", base, base, disp, {"training_rollouts": 0}))
+
+    nets = None
+    if not skip_network:
+        from rvdjax import nn
+
+        path = out / "nn_paper" / "networks.npz"
+        t0 = time.perf_counter()
+        if path.exists():
+            nets, _ = nn.load(path, hidden=scn.nn.hidden)
+        else:
+            log("offline training of the paper's NN-SMC networks (rvdjax.nn.train)")
+            nets, report = nn.train(scn, verbose=not quiet)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            nn.save(path, nets, meta={"report": report})
+        nn_wall = time.perf_counter() - t0
+        pnet = tune.make_problem(scn, "network", nets)
+        res = _evaluate(scn, "network", nets, tune.initial_theta(pnet), n, chunk)
+        rows.append(
+            _row(
+                "paper NN-SMC (offline)",
+                res,
+                base,
+                disp,
+                {"training_rollouts": 0, "offline_training_wall_s": nn_wall},
+            )
+        )
+
+    runs = [("gradient-tuned gains", "gains", "gradient", "gains_gradient")]
+    if not skip_network:
+        runs.append(("gradient-tuned gain network", "network", "gradient", "network_gradient"))
+    runs.append((f"{t.baseline} (gradient-free) gains", "gains", t.baseline, f"gains_{t.baseline}"))
+    for label, what, method, sub in runs:
+        log(f"{label}: tuning into {out / sub}")
+        t0 = time.perf_counter()
+        r = tune.run(scn, what=what, method=method, nets=nets, out=out / sub, quiet=quiet)
+        wall = time.perf_counter() - t0
+        m = r.metrics
+        res = _evaluate(scn, what, nets if what == "network" else None, r.theta, n, chunk)
+        rows.append(
+            _row(
+                label,
+                res,
+                base,
+                disp,
+                {
+                    "training_rollouts": m["training_rollouts"],
+                    "tuning_wall_s": wall,
+                    "validation_objective_initial": m["validation_objective_initial"],
+                    "validation_objective_final": m["validation_objective_final"],
+                    "done": m["done"],
+                    "units": m["units"],
+                    "unit": m["unit"],
+                    "stopped_early": m["stopped_early"],
+                    "resumed": m["resumed"],
+                    "gains_final": m.get("gains_final"),
+                },
+            )
+        )
+        curves[label] = r.history
+        if "default gains" not in hlines and what == "gains":
+            hlines["default gains"] = m["validation_objective_initial"]
+        if what == "network":
+            hlines["paper NN-SMC"] = m["validation_objective_initial"]
+    return rows, curves, hlines
+
+
+def memory_profile(scn: Scenario, batch: int, horizons, run_default: bool, quiet: bool):
+    """XLA's memory estimate of one gradient step (compile only) and one measured run."""
+    from rvdjax import bench
+
+    out = []
+    theta = None
+    for h, rec_every, ck in horizons:
+        s = scn.replace(sim={"horizon": h})
+        problem = tune.make_problem(s, "gains", record_every=rec_every, checkpoint=ck)
+        theta = tune.initial_theta(problem)
+        idx = jnp.arange(batch, dtype=jnp.int32)
+        key = jax.random.key(s.tune.seed)
+        t0 = time.perf_counter()
+        compiled = tune.loss_and_grad.lower(theta, problem, key, idx, jnp.asarray(1.0)).compile()
+        mem = bench._memory(getattr(compiled, "compiled", compiled))  # eqx wraps jax's
+        rec = {
+            "horizon_s": h,
+            "n_steps": problem.sim.n_steps,
+            "record_every": problem.sim.save_every,
+            "checkpoint": ck,
+            "batch": batch,
+            "xla_temp_mb": mem["temp_bytes"] / 2**20,
+            "xla_peak_mb": mem["peak_bytes"] / 2**20,
+            "compile_s": time.perf_counter() - t0,
+        }
+        if run_default and h == scn.sim.horizon and ck:  # the default and the sqrt one
+            rss0 = bench.rss_mb()
+            have = bench.reset_peak_rss()
+            t1 = time.perf_counter()
+            (_, (J, _)), g = jax.block_until_ready(
+                compiled(theta, problem, key, idx, jnp.asarray(1.0))
+            )
+            rec.update(
+                run_s=time.perf_counter() - t1,
+                rss_before_mb=rss0,
+                run_peak_rss_mb=bench.peak_rss_since_reset_mb() if have else None,
+                grad_finite=bool(np.all(np.isfinite(ravel_pytree(g)[0]))),
+            )
+        out.append(rec)
+        if not quiet:
+            print(f"memory: {rec}", file=sys.stderr, flush=True)
+        del compiled
+    return out
+
+
+def gradient_horizons(scn: Scenario, horizons, n: int, quiet: bool):
+    """Per-rollout gradient statistics at theta0 for several training horizons."""
+    out = []
+    for h in horizons:
+        s = scn.replace(sim={"horizon": h})
+        problem = tune.make_problem(s, "gains")
+        theta = tune.initial_theta(problem)
+        key = jax.random.key(s.tune.seed)
+        gs, Js = [], []
+        t0 = time.perf_counter()
+        for i in range(n):
+            (_, (J, _)), g = tune.loss_and_grad(theta, problem, key, jnp.asarray([i]), 1.0)
+            gs.append(np.asarray(ravel_pytree(g)[0]))
+            Js.append(float(J[0]))
+        G = np.stack(gs)
+        norms = np.linalg.norm(G, axis=1)
+        mean = G.mean(0)
+        rec = {
+            "horizon_s": h,
+            "rollouts": n,
+            "objective_mean": float(np.mean(Js)),
+            "grad_norm_median": float(np.median(norms)),
+            "grad_norm_max": float(norms.max()),
+            "mean_grad_norm": float(np.linalg.norm(mean)),
+            # signal-to-noise of the batch gradient: |mean| / (spread / sqrt(n))
+            "snr": float(np.linalg.norm(mean) / (np.linalg.norm(G.std(0, ddof=1)) / math.sqrt(n))),
+            "relative_grad_norm_median": float(np.median(norms) / np.mean(Js)),
+            "finite": bool(np.all(np.isfinite(G))),
+            "wall_s": time.perf_counter() - t0,
+        }
+        out.append(rec)
+        if not quiet:
+            print(f"gradient horizon: {rec}", file=sys.stderr, flush=True)
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--config", metavar="FILE")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--n", type=int, default=None, help="held-out rollouts (1000; quick 64)")
+    p.add_argument("--chunk", type=int, default=128, help="rollouts per evaluation call")
+    p.add_argument("--skip-network", action="store_true")
+    p.add_argument("--only-measurements", action="store_true", help="skip the comparison")
+    p.add_argument("--memory", action="store_true")
+    p.add_argument("--memory-batch", type=int, default=256)
+    p.add_argument("--memory-run", action="store_true", help="also run the default horizon")
+    p.add_argument("--gradient-horizons", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--out", default="out/gain_tuning")
+    args = p.parse_args(argv)
+    scn = Scenario.load(args.config) if args.config else Scenario.paper()
+    overrides = (tune.quick_overrides(scn) if args.quick else []) + args.set
+    if overrides:
+        scn = scn.with_overrides(overrides)
+    n = args.n or (64 if args.quick else 1000)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = {
+        "scenario_overrides": overrides,
+        "n_test": n,
+        "quick": args.quick,
+        "device": str(jax.devices()[0]),
+    }
+    if not args.only_measurements:
+        rows, curves, hlines = compare(scn, out, n, args.chunk, args.skip_network, args.quiet)
+        results["table"] = rows
+        (out / "table.md").write_text(_markdown(rows, n, scn))
+        _plot(curves, hlines, out / "objective_vs_rollouts.png")
+        print(_markdown(rows, n, scn))
+    H = scn.sim.horizon
+    if args.memory:
+        hs = [
+            (H / 4, 0, True),
+            (H / 2, 0, True),
+            (H, 0, True),
+            (H / 4, 1, True),
+            (H / 2, 1, True),
+            (H, 1, True),
+            (H / 20, 1, False),
+            (H / 10, 1, False),
+        ]
+        results["memory"] = memory_profile(scn, args.memory_batch, hs, args.memory_run, args.quiet)
+    if args.gradient_horizons:
+        hs = [h for h in (1.0, 2.0, 5.0, 10.0, 20.0) if h <= H]
+        results["gradient_horizons"] = gradient_horizons(scn, hs, 8, args.quiet)
+    (out / "results.json").write_text(
+        json.dumps(tune._json_clean(results), indent=2, allow_nan=False) + "\n"
+    )
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
