@@ -12,16 +12,15 @@ printed as one line ``warning: ...`` on stderr.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import importlib
-import json
 import math
 import os
-import secrets
 import sys
 import time
 import warnings
 from collections.abc import Callable
+
+from rvdjax._io import atomic_write_json, atomic_write_npz
 
 __all__ = ["main", "COMMANDS", "CLIError"]
 
@@ -75,31 +74,6 @@ def _warn(message: str) -> None:
 
 
 # ----------------------------------------------------------------------------- helpers
-
-
-def _write_atomic(path: str, write: Callable, mode: str = "wb") -> None:
-    """Write ``path`` through ``write(fileobj)`` into a temp file, then ``os.replace`` it."""
-    directory, base = os.path.split(os.path.abspath(path))
-    tmp = os.path.join(directory, f".{base}.{secrets.token_hex(6)}.tmp")
-    try:
-        with open(tmp, "x" + mode.replace("w", "")) as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-
-
-def _json_value(v):
-    """Strict JSON: non-finite floats (never settled / never reached / diverged) -> null."""
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, dict):
-        return {k: _json_value(x) for k, x in v.items()}
-    return v
 
 
 def _load_scenario(path: str | None):
@@ -328,9 +302,7 @@ def _cmd_simulate(args) -> int:
         _warn("the trajectory has non-finite values: the rollout diverged")
 
     arrays = {k: np.asarray(getattr(traj, k)) for k in TRAJECTORY_KEYS}
-    _write_atomic(
-        os.path.join(outdir, "trajectory.npz"), lambda f: np.savez(f, **arrays), mode="wb"
-    )
+    atomic_write_npz(os.path.join(outdir, "trajectory.npz"), arrays)
     scn.save(os.path.join(outdir, "config.toml"))
     figures = []
     if not args.no_figures:
@@ -366,8 +338,7 @@ def _cmd_simulate(args) -> int:
         "rvdjax_version": rvdjax.__version__,
         "files": ["trajectory.npz", "summary.json", "config.toml", *figures],
     }
-    text = json.dumps(_json_value(summary), indent=2, allow_nan=False) + "\n"
-    _write_atomic(os.path.join(outdir, "summary.json"), lambda f: f.write(text.encode()), mode="wb")
+    atomic_write_json(os.path.join(outdir, "summary.json"), summary)
 
     p = summary
     lines = [
@@ -392,6 +363,7 @@ def _cmd_simulate(args) -> int:
 
 
 # -------------------------------------------------------------------------------- main
+
 
 #: Subcommand name -> builder ``f(subparsers)`` that adds it (sets ``func`` as default).
 def _from_module(name: str) -> Callable:

@@ -62,7 +62,6 @@ statistics go to ``metrics.json["dispersed"]``.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import time
@@ -70,6 +69,9 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
+
+from rvdjax._io import atomic_write_json
+from rvdjax.cli import TRAJECTORY_KEYS
 
 __all__ = [
     "QUICK_OVERRIDES",
@@ -402,39 +404,6 @@ def _batch():
     return _BATCH
 
 
-TRAJECTORY_KEYS = (
-    "t",
-    "rho",
-    "sigma",
-    "s",
-    "force",
-    "torque",
-    "rel_position",
-    "attitude_error",
-    "ks1",
-    "ks2",
-)
-
-
-def _json_value(v):
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, dict):
-        return {k: _json_value(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_json_value(x) for x in v]
-    if isinstance(v, np.generic):
-        return _json_value(v.item())
-    return v
-
-
-def _write_text(path: str, text: str) -> None:
-    tmp = f"{path}.{os.getpid()}.tmp"
-    with open(tmp, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
 def _plot_gains(traj, path: str) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -626,8 +595,7 @@ def run(
         result["timing_s"]["dispersed"] = time.perf_counter() - t1
         log(f"compare: dispersed Monte Carlo ({n} each) in {time.perf_counter() - t1:.1f} s")
         result["timing_s"]["total"] = time.perf_counter() - t_start
-    text = json.dumps(_json_value(result), indent=2, allow_nan=False) + "\n"
-    _write_text(os.path.join(out, "metrics.json"), text)
+    atomic_write_json(os.path.join(out, "metrics.json"), result)
     return result
 
 

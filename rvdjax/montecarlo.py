@@ -97,7 +97,6 @@ import json
 import math
 import os
 import re
-import secrets
 import sys
 import time
 import zipfile
@@ -115,6 +114,7 @@ from jax.sharding import PartitionSpec as P
 
 from rvdjax import build, closed_loop, lie
 from rvdjax import metrics as _metrics
+from rvdjax._io import atomic_write as _atomic_write
 from rvdjax.config import ConfigError, DispersionConfig, Scenario
 from rvdjax.dynamics import RelativeState, RigidBody
 from rvdjax.smc import FixedTimeSMC, reaching_time_bound, sliding_time_bound
@@ -474,44 +474,6 @@ def _npz_bytes(arrays: Mapping[str, Any]) -> bytes:
             with zf.open(info, "w", force_zip64=True) as f:
                 np.lib.format.write_array(f, np.asarray(a), allow_pickle=False)
     return buf.getvalue()
-
-
-def _fsync_dir(directory: str) -> None:
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:  # pragma: no cover - platforms without directory fds
-        return
-    try:
-        os.fsync(fd)
-    except OSError:  # pragma: no cover
-        pass
-    finally:
-        os.close(fd)
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same directory + ``os.replace``."""
-    directory, base = os.path.split(os.path.abspath(path))
-    while True:
-        tmp = os.path.join(directory, f".{base}.{secrets.token_hex(6)}.tmp")
-        try:
-            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-            break
-        except FileExistsError:  # pragma: no cover
-            continue
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    _fsync_dir(directory)
 
 
 def _write_json(path: Path, obj: Any) -> None:

@@ -65,7 +65,6 @@ import functools
 import io
 import json
 import os
-import secrets
 import time
 from collections.abc import Mapping
 from typing import Any, NamedTuple
@@ -78,6 +77,7 @@ import optax
 from jaxtyping import Array
 
 from rvdjax import build, closed_loop, lie
+from rvdjax._io import atomic_write
 from rvdjax.config import NNConfig, Scenario
 from rvdjax.dynamics import PlantState, RelativeState
 from rvdjax.smc import reaching_law, sig
@@ -856,19 +856,7 @@ def save(path, nets: Networks, meta: Mapping[str, Any] | None = None) -> None:
     }
     buf = io.BytesIO()
     np.savez(buf, __header__=np.asarray(json.dumps(header)), **arrays)
-    path = os.fspath(path)
-    directory, base = os.path.split(os.path.abspath(path))
-    tmp = os.path.join(directory, f".{base}.{secrets.token_hex(6)}.tmp")
-    try:
-        with open(tmp, "xb") as f:
-            f.write(buf.getvalue())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(path, buf.getvalue())
 
 
 def load(path, *, hidden: int | None = None, dtype=jnp.float64) -> tuple[Networks, dict]:

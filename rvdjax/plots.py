@@ -19,8 +19,8 @@ function returns the ``Figure``. :func:`save_all` writes the five PNGs.
 
 from __future__ import annotations
 
+import io
 import os
-import secrets
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -28,6 +28,8 @@ import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+
+from rvdjax._io import atomic_write
 
 __all__ = [
     "plot_position",
@@ -315,15 +317,9 @@ FIGURES = {
 
 
 def _save_atomic(fig: Figure, path: str, dpi: int) -> None:
-    directory, base = os.path.split(os.path.abspath(path))
-    tmp = os.path.join(directory, f".{base}.{secrets.token_hex(6)}.tmp")
-    try:
-        fig.savefig(tmp, format="png", dpi=dpi)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
+    atomic_write(path, buf.getvalue())
 
 
 def save_all(trajs, outdir, *, reach_time_bound=None, dpi: int = 120) -> dict[str, str]:
