@@ -41,6 +41,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from rvdjax import montecarlo, tune
+from rvdjax._io import json_value
 from rvdjax.config import Scenario
 
 
@@ -266,12 +267,12 @@ def memory_profile(scn: Scenario, batch: int, horizons, run_default: bool, quiet
     return out
 
 
-def gradient_horizons(scn: Scenario, horizons, n: int, quiet: bool):
+def gradient_horizons(scn: Scenario, horizons, n: int, quiet: bool, what="gains", nets=None):
     """Per-rollout gradient statistics at theta0 for several training horizons."""
     out = []
     for h in horizons:
         s = scn.replace(sim={"horizon": h})
-        problem = tune.make_problem(s, "gains")
+        problem = tune.make_problem(s, what, nets)
         theta = tune.initial_theta(problem)
         key = jax.random.key(s.tune.seed)
         gs, Js = [], []
@@ -284,8 +285,10 @@ def gradient_horizons(scn: Scenario, horizons, n: int, quiet: bool):
         norms = np.linalg.norm(G, axis=1)
         mean = G.mean(0)
         rec = {
+            "what": what,
             "horizon_s": h,
             "rollouts": n,
+            "grad_norms": norms.tolist(),
             "objective_mean": float(np.mean(Js)),
             "grad_norm_median": float(np.median(norms)),
             "grad_norm_max": float(norms.max()),
@@ -315,6 +318,11 @@ def main(argv=None) -> int:
     p.add_argument("--memory-batch", type=int, default=256)
     p.add_argument("--memory-run", action="store_true", help="also run the default horizon")
     p.add_argument("--gradient-horizons", action="store_true")
+    p.add_argument(
+        "--gradient-horizons-nets",
+        metavar="FILE",
+        help="also for the gain network of these networks (rvdjax.nn checkpoint)",
+    )
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--out", default="out/gain_tuning")
     args = p.parse_args(argv)
@@ -353,8 +361,15 @@ def main(argv=None) -> int:
     if args.gradient_horizons:
         hs = [h for h in (1.0, 2.0, 5.0, 10.0, 20.0) if h <= H]
         results["gradient_horizons"] = gradient_horizons(scn, hs, 8, args.quiet)
+        if args.gradient_horizons_nets:
+            from rvdjax import nn
+
+            nets, _ = nn.load(args.gradient_horizons_nets, hidden=scn.nn.hidden)
+            results["gradient_horizons"] += gradient_horizons(
+                scn, hs, 8, args.quiet, "network", nets
+            )
     (out / "results.json").write_text(
-        json.dumps(tune._json_clean(results), indent=2, allow_nan=False) + "\n"
+        json.dumps(json_value(results), indent=2, allow_nan=False) + "\n"
     )
     print(f"wrote {out}")
     return 0

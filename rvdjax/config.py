@@ -31,8 +31,6 @@ import dataclasses
 import math
 import numbers
 import os
-import secrets
-import stat
 import tomllib
 import warnings
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -970,7 +968,18 @@ class TuneConfig(_Section):
         32, "int", "", "Monte Carlo rollouts per optimizer step", range=_Range(lo=1, lo_incl=True)
     )
     learning_rate: float = _field(
-        0.05, "float", "-", "Adam learning rate (free parameters, normalised objective)", range=_POS
+        0.05,
+        "float",
+        "-",
+        "Adam learning rate of the free gains (log / logit coordinates, normalised objective)",
+        range=_POS,
+    )
+    network_learning_rate: float = _field(
+        0.005,
+        "float",
+        "-",
+        "Adam learning rate of the gain network's weights (what = network)",
+        range=_POS,
     )
     clip_norm: float = _field(
         1.0,
@@ -1224,34 +1233,9 @@ class Scenario:
 
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write :meth:`to_toml` atomically (temp file in the same directory, then os.replace)."""
-        path = os.fspath(path)
-        text = self.to_toml().encode("utf-8")
-        directory, base = os.path.split(os.path.abspath(path))
-        while True:
-            tmp = os.path.join(directory, f".{base}.{secrets.token_hex(6)}.tmp")
-            try:
-                fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-                break
-            except FileExistsError:  # pragma: no cover
-                continue
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(text)
-                f.flush()
-                os.fsync(f.fileno())
-            try:
-                os.chmod(tmp, stat.S_IMODE(os.stat(path).st_mode))  # keep an existing mode
-            except FileNotFoundError:
-                pass
-            os.replace(tmp, path)
-        except BaseException:
-            try:
-                os.unlink(tmp)
-            except FileNotFoundError:
-                pass
-            raise
+        from rvdjax._io import atomic_write
 
-    # ---- derived scenarios -----------------------------------------------------------------
+        atomic_write(path, self.to_toml().encode("utf-8"), keep_mode=True)
 
     def replace(self, **sections: Any) -> Scenario:
         """A copy with whole sections replaced; a mapping updates only the keys it names."""

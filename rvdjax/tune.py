@@ -69,8 +69,9 @@ success rule. Validation and selection as for gradient tuning (the CMA-ES mean /
 
 Checkpoints. ``out/checkpoint.npz`` (every ``checkpoint_every`` steps, atomically) holds the
 iterate, the optimizer state, the best validated iterate, the counters and the history, and a
-fingerprint of everything that defines the run (resolved scenario except ``tune.steps`` and
-``tune.checkpoint_every``, what, method, initial parameters). A rerun with the same arguments
+fingerprint of everything that defines the run (the scenario outside ``[tune]``, the
+``[tune]`` keys that change the iterates of this method, what, method, initial parameters;
+not e.g. ``tune.steps``, so a finished run can be extended). A rerun with the same arguments
 resumes and continues exactly as an uninterrupted run would (the draws depend on the step
 index only); a checkpoint of another run in ``out`` is an error.
 
@@ -90,7 +91,6 @@ import io
 import json
 import math
 import os
-import secrets
 import sys
 import time
 from collections.abc import Mapping, Sequence
@@ -106,6 +106,7 @@ from jax.flatten_util import ravel_pytree
 
 from rvdjax import build, closed_loop, lie, montecarlo
 from rvdjax import metrics as _metrics
+from rvdjax._io import atomic_write, atomic_write_json, json_value
 from rvdjax.config import ConfigError, DispersionConfig, NNConfig, Scenario, TuneConfig
 from rvdjax.dynamics import RelativeState
 from rvdjax.smc import FixedTimeSMC, SMCGains
@@ -560,57 +561,53 @@ def cma_tell(state: CMAState, xs, fitness) -> CMAState:
 # --------------------------------------------------------------------------- storage
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    directory, base = os.path.split(os.path.abspath(path))
-    tmp = os.path.join(directory, f".{base}.{secrets.token_hex(6)}.tmp")
-    try:
-        with open(tmp, "xb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def _json_default(v):
-    if isinstance(v, np.generic):
-        return v.item()
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    raise TypeError(f"not JSON serialisable: {type(v).__name__}")
-
-
-def _json_clean(v):
-    """Strict JSON: non-finite floats -> null."""
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, dict):
-        return {k: _json_clean(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_json_clean(x) for x in v]
-    if isinstance(v, np.generic):
-        return _json_clean(v.item())
-    if isinstance(v, np.ndarray):
-        return _json_clean(v.tolist())
-    return v
-
-
-def _write_json(path: Path, obj) -> None:
-    text = json.dumps(_json_clean(obj), indent=2, allow_nan=False, default=_json_default)
-    _atomic_write(path, (text + "\n").encode("utf-8"))
-
-
 def _leaves(tree) -> list[np.ndarray]:
     return [np.asarray(x) for x in jax.tree.leaves(tree)]
 
 
+#: The ``[tune]`` keys that change the iterates of a run, by method (the others, e.g. the
+#: step budget, the checkpoint interval or the test seed, may differ when a run resumes).
+_RUN_KEYS = {
+    "gradient": ("batch", "clip_norm", "horizon", "record_every", "checkpoint", "seed"),
+    "search": (
+        "batch",
+        "horizon",
+        "record_every",
+        "seed",
+        "baseline",
+        "population",
+        "baseline_sigma",
+    ),
+}
+_VALIDATION_KEYS = (
+    "validation_rollouts",
+    "validate_every",
+    "patience",
+    "min_delta",
+    "validation_seed",
+    "weight_position",
+    "weight_attitude",
+    "weight_delta_v",
+    "weight_torque_impulse",
+    "weight_chattering",
+    "weight_limit",
+    "force_limit",
+    "torque_limit",
+)
+
+
 def _fingerprint(problem: Problem, scn: Scenario, method: str, theta0) -> str:
-    """sha256 of what defines a run (budget-only keys excluded, so a run can be extended)."""
-    base = scn.replace(tune={"steps": 1, "checkpoint_every": 1})
+    """sha256 of what defines a run: the scenario outside ``[tune]`` (and outside ``[nn]``
+    for the gains), the ``[tune]`` keys of this method, the initial parameters."""
+    t = scn.tune
+    base = scn.replace(tune=TuneConfig())
+    if problem.what == "gains":
+        base = base.replace(nn=NNConfig())
+    keys = _RUN_KEYS["gradient" if method == "gradient" else "search"] + _VALIDATION_KEYS
+    if method == "gradient":
+        keys += ("learning_rate",) if problem.what == "gains" else ("network_learning_rate",)
     h = hashlib.sha256(base.to_toml().encode("utf-8"))
+    h.update(json.dumps({k: getattr(t, k) for k in keys}, sort_keys=True).encode("utf-8"))
     h.update(f"{FORMAT}:{FORMAT_VERSION}:{problem.what}:{method};".encode())
     for a in _leaves(theta0) + _leaves(problem.sim.params):
         if jnp.issubdtype(a.dtype, jax.dtypes.prng_key):  # pragma: no cover
@@ -624,7 +621,7 @@ def _save_checkpoint(path: Path, fingerprint: str, trees: Mapping[str, Any], met
     arrays = {
         "__meta__": np.asarray(
             json.dumps(
-                _json_clean(
+                json_value(
                     {
                         **meta,
                         "fingerprint": fingerprint,
@@ -640,7 +637,7 @@ def _save_checkpoint(path: Path, fingerprint: str, trees: Mapping[str, Any], met
             arrays[f"{name}/{i:04d}"] = a
     buf = io.BytesIO()
     np.savez(buf, **arrays)
-    _atomic_write(path, buf.getvalue())
+    atomic_write(path, buf.getvalue())
 
 
 def _load_checkpoint(path: Path, fingerprint: str, templates: Mapping[str, Any]):
@@ -947,17 +944,17 @@ class _Common:
         self.initial_validation = np.asarray([np.inf if x is None else x for x in iv])
 
 
-def _make_optimizer(t: TuneConfig):
-    return optax.chain(optax.clip_by_global_norm(t.clip_norm), optax.adam(t.learning_rate))
+def _make_optimizer(clip_norm: float, learning_rate: float):
+    return optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(learning_rate))
 
 
 _UPDATES: dict = {}
 
 
-def _update_fn(t: TuneConfig):
-    key = (t.clip_norm, t.learning_rate)
+def _update_fn(clip_norm: float, learning_rate: float):
+    key = (clip_norm, learning_rate)
     if key not in _UPDATES:
-        opt = _make_optimizer(t)
+        opt = _make_optimizer(clip_norm, learning_rate)
 
         @jax.jit
         def update(g, opt_state, theta):
@@ -971,7 +968,8 @@ def _update_fn(t: TuneConfig):
 class _GradientRun(_Common):
     def __init__(self, problem, theta0, t):
         super().__init__(problem, theta0, t)
-        self.opt, self.update = _update_fn(t)
+        lr = t.learning_rate if problem.what == "gains" else t.network_learning_rate
+        self.opt, self.update = _update_fn(t.clip_norm, lr)
         self.opt_state = self.opt.init(theta0)
         self.key = jax.random.key(t.seed)
 
@@ -1174,7 +1172,7 @@ def _write_outputs(out: Path, scn, problem, theta, metrics, history, plot, param
         tuned = tuned_scenario(scn, theta)
         tuned.save(out / "tuned.toml")
         files.append("tuned.toml")
-        _write_json(
+        atomic_write_json(
             out / "params.json",
             {
                 "what": "gains",
@@ -1186,14 +1184,14 @@ def _write_outputs(out: Path, scn, problem, theta, metrics, history, plot, param
         nn, _ = _nn_modules()
         nn.save(out / "networks.npz", params.nets, meta={"tuned_by": "rvdjax.tune"})
         files.append("networks.npz")
-        _write_json(out / "params.json", {"what": "network", "networks": "networks.npz"})
+        atomic_write_json(out / "params.json", {"what": "network", "networks": "networks.npz"})
     if plot:
         plot_learning_curve(
             history, out / "learning_curve.png", title=f"{problem.what} ({metrics['method']})"
         )
         files.append("learning_curve.png")
     metrics["files"] = files
-    _write_json(out / "metrics.json", metrics)
+    atomic_write_json(out / "metrics.json", metrics)
 
 
 def plot_learning_curve(history: Mapping, path, title: str = "") -> None:
@@ -1228,7 +1226,7 @@ def plot_learning_curve(history: Mapping, path, title: str = "") -> None:
     ax.legend()
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
-    _atomic_write(Path(path), buf.getvalue())
+    atomic_write(Path(path), buf.getvalue())
 
 
 # ------------------------------------------------------------------------------- CLI

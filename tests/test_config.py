@@ -178,6 +178,7 @@ EXPECTED_DEFAULTS = {
         steps=200,
         batch=32,
         learning_rate=0.05,
+        network_learning_rate=0.005,
         clip_norm=1.0,
         horizon=0.0,
         record_every=1,

@@ -82,31 +82,7 @@ def _checkpoint_arrays(path):
 
 
 # The order matters for speed only: pytest-xdist hands the first tests out round-robin, so
-# the two gradient compiles (gains, network) start on different workers.
-
-
-def test_gradient_matches_central_differences_for_every_gain():
-    """jax.grad through the whole (noisy, dispersed, checkpointed) rollout vs central
-    differences of the forward objective (evaluated by the baselines' forward-only
-    function), for every free gain at the scenario's gains, and along a random direction
-    at other gains."""
-    problem = tune.make_problem(SCN, "gains")
-    assert problem.sim.checkpoint and problem.sim.save_every == 10
-    theta0 = tune.initial_theta(problem)
-    f = lambda *x: jnp.asarray(x, jnp.float64)
-    other = SMCGains(f(0.6), f(0.4), f(0.6), f(1.4), f(3, 4, 5, 6, 4, 3), f(4, 3, 5, 4, 3, 5))
-    rng = np.random.default_rng(3)
-    for theta, coordinates in ((theta0, True), (tune.gains_to_free(other), False)):
-        (loss, (J, terms)), g = tune.loss_and_grad(theta, problem, KEY, IDX, ONE)
-        assert np.all(np.asarray(terms) > 0)  # every term contributes
-        gf = np.asarray(ravel_pytree(g)[0])
-        assert gf.shape == (16,) and np.all(np.isfinite(gf))
-        assert float(loss) == pytest.approx(_forward(problem, theta, [np.zeros(16)])[0], rel=1e-13)
-        dirs = list(np.eye(16)) if coordinates else [rng.standard_normal(16)]
-        fd = _central(problem, theta, dirs, 1e-5)
-        ad = np.array([gf @ v for v in dirs])
-        rel = np.abs(ad - fd) / np.abs(fd)
-        assert np.all(rel < 1e-4), (rel, ad, fd)
+# the two gradient compiles (network, gains) start on different workers.
 
 
 def test_network_gradient_matches_central_differences():
@@ -136,7 +112,37 @@ def test_network_gradient_matches_central_differences():
         assert abs(fd - gf[i]) < 1e-4 * abs(fd), (i, fd, gf[i])
 
 
-def test_tuning_steps_are_finite_and_resume_continues_exactly(tmp_path):
+def test_gradient_is_exact_and_tuning_steps_are_finite_and_resumable(tmp_path):
+    """One test for the two uses of the gains' gradient (its compile is the dominant cost,
+    and a test is never split between pytest-xdist workers).
+
+    1. jax.grad through the whole (noisy, dispersed, checkpointed) rollout vs central
+       differences of the forward objective (evaluated by the baselines' forward-only
+       function), for every free gain at the scenario's gains, and along a random
+       direction at other gains.
+    2. A few optimizer steps: finite gradients; an interrupted and resumed run continues
+       exactly as an uninterrupted one; outputs; a checkpoint of another configuration is
+       refused.
+    """
+    problem = tune.make_problem(SCN, "gains")
+    assert problem.sim.checkpoint and problem.sim.save_every == 10
+    theta0 = tune.initial_theta(problem)
+    f = lambda *x: jnp.asarray(x, jnp.float64)
+    other = SMCGains(f(0.6), f(0.4), f(0.6), f(1.4), f(3, 4, 5, 6, 4, 3), f(4, 3, 5, 4, 3, 5))
+    rng = np.random.default_rng(3)
+    for theta, coordinates in ((theta0, True), (tune.gains_to_free(other), False)):
+        (loss, (J, terms)), g = tune.loss_and_grad(theta, problem, KEY, IDX, ONE)
+        assert np.all(np.asarray(terms) > 0)  # every term contributes
+        gf = np.asarray(ravel_pytree(g)[0])
+        assert gf.shape == (16,) and np.all(np.isfinite(gf))
+        assert float(loss) == pytest.approx(_forward(problem, theta, [np.zeros(16)])[0], rel=1e-13)
+        dirs = list(np.eye(16)) if coordinates else [rng.standard_normal(16)]
+        fd = _central(problem, theta, dirs, 1e-5)
+        ad = np.array([gf @ v for v in dirs])
+        rel = np.abs(ad - fd) / np.abs(fd)
+        assert np.all(rel < 1e-4), (rel, ad, fd)
+
+    # ---- 2. the optimizer loop
     straight = tune.run(SCN, out=tmp_path / "a", progress=False, quiet=True)
     m = straight.metrics
     assert m["done"] == 4 and m["finished"] and not m["resumed"]
