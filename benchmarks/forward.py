@@ -105,7 +105,8 @@ def markdown(data: dict) -> str:
             env,
             [
                 f"workload: paper scenario, noise on, {data['horizon_s']:g} s at dt = "
-                f"{data['dt_s']:g} s ({data['n_steps']} control periods, tsit5, 1 step each)",
+                f"{data['dt_s']:g} s ({data['n_steps']} control periods, "
+                f"{data.get('solver', 'rk4')}, 1 step each)",
                 f"load average (1/5/15 min) at start {data['load_average_start']}, "
                 f"at end {data['load_average_end']}; the machine is shared, so compare "
                 "ratios within this run",
@@ -247,9 +248,9 @@ def main(argv=None) -> int:
     p.add_argument(
         "--chunk",
         type=int,
-        default=256,
+        default=1024,
         help="run a device's share of the batch as lax.map over vmapped chunks of this size "
-        "when it is larger (0: always one vmap; default 256)",
+        "when it is larger (0: always one vmap; default 1024 = rvdjax.bench.DEFAULT_CHUNK)",
     )
     p.add_argument(
         "--plain",
@@ -285,8 +286,10 @@ def main(argv=None) -> int:
         common.log(f"forward worker with {n} CPU device(s)")
         rows += common.run_worker(__file__, dict(spec, jobs=jobs(args, n)), devices=n)
     add_ratios(rows, base)
-    n_steps = bench.simulation(bench.workload("float32", args.horizon, args.dt, args.set)).n_steps
+    scn = bench.workload("float32", args.horizon, args.dt, args.set)
+    n_steps = bench.simulation(scn).n_steps
     data = {
+        "solver": scn.sim.solver,
         "horizon_s": args.horizon,
         "dt_s": args.dt,
         "n_steps": n_steps,

@@ -9,10 +9,12 @@ run needs) and the process's peak resident memory during the timed calls (the pe
 reset after compiling, so compile memory is not counted).
 
 Batches above ``--chunk`` (256) run as ``jax.lax.map`` over vmapped chunks in both passes
-(see ``forward.py``). ``closed_loop.simulate`` has no ``jax.checkpoint`` on its scan body,
-so reverse mode stores the residuals of every step: memory grows linearly with the horizon
-(``--memory-horizons`` compiles the gradient at several horizons and reports XLA's
-estimate, without running it).
+(see ``forward.py``). By default (``Simulation.checkpoint = False``) reverse mode stores the
+residuals of every step, so memory grows linearly with the horizon with a large constant;
+``--checkpoint both`` (the default) also measures ``Simulation.checkpoint = True``
+(``jax.checkpoint`` on each control period: one carry per step is stored and the forward
+pass is recomputed). ``--memory-horizons`` compiles the gradient at several horizons and
+reports XLA's estimate, without running it.
 
     python benchmarks/gradient.py [--batches 64,1024] [--dtypes float32,float64]
 
@@ -42,6 +44,7 @@ def worker(spec: dict) -> dict:
         max_bytes=spec["max_bytes"],
         parts=parts,
         chunk=spec.get("chunk"),
+        checkpoint=spec.get("checkpoint", False),
     )
     r["horizon_s"] = spec["horizon"]
     return r
@@ -49,12 +52,16 @@ def worker(spec: dict) -> dict:
 
 def compile_only(spec: dict) -> dict:
     """XLA's memory estimate of the gradient at one horizon (compiled, not run)."""
+    import dataclasses
+
     import jax
 
     from rvdjax import bench
 
     scn = bench.workload(spec["dtype"], spec["horizon"], spec["dt"], spec["overrides"])
     sim = bench.simulation(scn)
+    if spec.get("checkpoint"):
+        sim = dataclasses.replace(sim, checkpoint=True)
     _, vg, batch_sh, rep = bench.gradient_fns(jax.devices())
     keys = jax.device_put(bench._keys(0, spec["batch"]), batch_sh)
     sim = jax.device_put(sim, rep)
@@ -62,12 +69,25 @@ def compile_only(spec: dict) -> dict:
     return {
         "dtype": spec["dtype"],
         "batch": spec["batch"],
+        "checkpoint": bool(spec.get("checkpoint")),
         "horizon_s": spec["horizon"],
         "n_steps": sim.n_steps,
         "compile_s": r["compile_s"],
         "temp_bytes": r["temp_bytes"],
         "peak_bytes": r["peak_bytes"],
     }
+
+
+def _run(base, dtype, b, ckpt, devices) -> dict:
+    common.log(f"gradient worker {dtype} batch {b}{' checkpointed' if ckpt else ''}")
+    load = common.load_average()
+    r = common.run_worker(__file__, dict(base, dtype=dtype, batch=b, checkpoint=ckpt), devices)
+    r["load_average"] = load
+    common.log(
+        f"  forward {r.get('forward', {}).get('median_s')} s, grad "
+        f"{r.get('gradient', {}).get('median_s')} s, ratio {r.get('grad_over_forward')}"
+    )
+    return r
 
 
 def markdown(data: dict) -> str:
@@ -78,6 +98,7 @@ def markdown(data: dict) -> str:
             {
                 "dtype": r["dtype"],
                 "batch": r["batch"],
+                "ckpt": "yes" if r.get("checkpoint") else "no",
                 "chunk": r.get("chunk") or "-",
                 "fwd_s": f.get("median_s"),
                 "grad_s": g.get("median_s"),
@@ -96,6 +117,7 @@ def markdown(data: dict) -> str:
     cols = [
         ("dtype", "dtype", ""),
         ("batch", "batch", "d"),
+        ("checkpoint", "ckpt", ""),
         ("chunk", "chunk", "d"),
         ("forward (s)", "fwd_s", ".3f"),
         ("value_and_grad (s)", "grad_s", ".3f"),
@@ -120,8 +142,8 @@ def markdown(data: dict) -> str:
                 f"{data['devices']} CPU device(s)",
                 f"load average at start {data['load_average_start']}, at end "
                 f"{data['load_average_end']}",
-                "no jax.checkpoint in closed_loop.simulate: reverse mode keeps every step's "
-                "residuals",
+                "checkpoint no: Simulation.checkpoint = False (the default; reverse mode keeps "
+                "every step's residuals); yes: jax.checkpoint on each control period",
             ],
         ),
         common.table(rows, cols),
@@ -132,9 +154,13 @@ def markdown(data: dict) -> str:
             "## Gradient memory against horizon (XLA estimate, compiled only)",
             "",
             common.table(
-                [dict(r, mib=_mib(r["peak_bytes"])) for r in data["memory_vs_horizon"]],
+                [
+                    dict(r, mib=_mib(r["peak_bytes"]), ckpt="yes" if r.get("checkpoint") else "no")
+                    for r in data["memory_vs_horizon"]
+                ],
                 [
                     ("dtype", "dtype", ""),
+                    ("checkpoint", "ckpt", ""),
                     ("batch", "batch", "d"),
                     ("horizon (s)", "horizon_s", "g"),
                     ("steps", "n_steps", "d"),
@@ -159,18 +185,29 @@ def _mib(b):
 def plot(data: dict):
     fig, (a1, a2) = common.figure(2, width=5.5)
     for dtype in sorted({r["dtype"] for r in data["runs"]}):
-        sel = sorted(
-            (
-                r
-                for r in data["runs"]
-                if r["dtype"] == dtype and "median_s" in r.get("gradient", {})
-            ),
-            key=lambda r: r["batch"],
-        )
-        if sel:
+        for ckpt in (False, True):
+            sel = sorted(
+                (
+                    r
+                    for r in data["runs"]
+                    if r["dtype"] == dtype
+                    and bool(r.get("checkpoint")) == ckpt
+                    and "median_s" in r.get("gradient", {})
+                ),
+                key=lambda r: r["batch"],
+            )
+            if not sel:
+                continue
             b = [r["batch"] for r in sel]
-            a1.plot(b, [r["forward"]["median_s"] for r in sel], "o--", label=f"forward {dtype}")
-            a1.plot(b, [r["gradient"]["median_s"] for r in sel], "s-", label=f"grad {dtype}")
+            tag = f"{dtype}{', checkpointed' if ckpt else ''}"
+            if not ckpt:
+                a1.plot(b, [r["forward"]["median_s"] for r in sel], "o--", label=f"forward {dtype}")
+            a1.plot(
+                b,
+                [r["gradient"]["median_s"] for r in sel],
+                "s-" if not ckpt else "^-",
+                label=f"grad {tag}",
+            )
     a1.set_xscale("log")
     a1.set_yscale("log")
     a1.set_xlabel("batch")
@@ -180,17 +217,23 @@ def plot(data: dict):
     a1.legend(fontsize=8)
     mem = data["memory_vs_horizon"]
     for dtype in sorted({r["dtype"] for r in mem}):
-        sel = sorted((r for r in mem if r["dtype"] == dtype), key=lambda r: r["horizon_s"])
-        a2.plot(
-            [r["horizon_s"] for r in sel],
-            [_mib(r["peak_bytes"]) for r in sel],
-            "o-",
-            label=f"{dtype}, batch {sel[0]['batch']}",
-        )
+        for ckpt in (False, True):
+            sel = sorted(
+                (r for r in mem if r["dtype"] == dtype and bool(r.get("checkpoint")) == ckpt),
+                key=lambda r: r["horizon_s"],
+            )
+            if sel:
+                a2.plot(
+                    [r["horizon_s"] for r in sel],
+                    [_mib(r["peak_bytes"]) for r in sel],
+                    "o-",
+                    label=f"{dtype}, batch {sel[0]['batch']}{', checkpointed' if ckpt else ''}",
+                )
     a2.set_xlabel("horizon (s)")
     a2.set_ylabel("XLA peak memory of the gradient (MiB)")
-    a2.set_title("gradient memory vs horizon (no checkpointing)")
-    a2.grid(True, alpha=0.3)
+    a2.set_yscale("log")
+    a2.set_title("gradient memory vs horizon")
+    a2.grid(True, which="both", alpha=0.3)
     if mem:
         a2.legend(fontsize=8)
     return fig
@@ -227,6 +270,13 @@ def main(argv=None) -> int:
         help="evaluate batches above this as lax.map over vmapped chunks of it, in the "
         "forward pass and the gradient alike (0: one vmap; default 256)",
     )
+    p.add_argument(
+        "--checkpoint",
+        choices=["off", "on", "both"],
+        default="both",
+        help="Simulation.checkpoint (jax.checkpoint on each step) off, on, or both "
+        "(float32 only; default both)",
+    )
     p.add_argument("--memory-batch", type=int, default=64)
     p.add_argument("--memory-dtypes", type=common.names, default=["float32"])
     p.add_argument("--no-memory-horizons", action="store_true")
@@ -247,28 +297,31 @@ def main(argv=None) -> int:
         "chunk": args.chunk or None,
     }
     runs = []
-    for dtype in args.dtypes:
-        for b in args.batches:
-            if dtype == "float64" and b > args.f64_max_batch:
-                continue
-            common.log(f"gradient worker {dtype} batch {b}")
-            load = common.load_average()
-            r = common.run_worker(__file__, dict(base, dtype=dtype, batch=b), args.devices)
-            r["load_average"] = load
-            common.log(
-                f"  forward {r.get('forward', {}).get('median_s')} s, grad "
-                f"{r.get('gradient', {}).get('median_s')} s, ratio {r.get('grad_over_forward')}"
-            )
-            runs.append(r)
+    modes = {"off": [False], "on": [True], "both": [False, True]}[args.checkpoint]
+    for ckpt in modes:
+        for dtype in args.dtypes:
+            for b in args.batches:
+                if dtype == "float64" and (b > args.f64_max_batch or ckpt):
+                    continue
+                runs.append(_run(base, dtype, b, ckpt, args.devices))
     mem = []
     if not args.no_memory_horizons:
-        for dtype in args.memory_dtypes:
-            for h in args.memory_horizons:
-                common.log(f"gradient memory estimate {dtype} batch {args.memory_batch} {h} s")
-                spec = dict(
-                    base, dtype=dtype, batch=args.memory_batch, horizon=h, compile_only=True
-                )
-                mem.append(common.run_worker(__file__, spec, args.devices))
+        for ckpt in modes:
+            for dtype in args.memory_dtypes:
+                for h in args.memory_horizons:
+                    common.log(
+                        f"gradient memory estimate {dtype} batch {args.memory_batch} {h} s"
+                        f"{' checkpointed' if ckpt else ''}"
+                    )
+                    spec = dict(
+                        base,
+                        dtype=dtype,
+                        batch=args.memory_batch,
+                        horizon=h,
+                        compile_only=True,
+                        checkpoint=ckpt,
+                    )
+                    mem.append(common.run_worker(__file__, spec, args.devices))
     data = {
         "horizon_s": args.horizon,
         "dt_s": args.dt,

@@ -85,7 +85,7 @@ def accuracy(args) -> list[dict]:
         tr = jax.jit(closed_loop.simulate)(sim, key)
         keys = ("rel_position", "attitude_error", "force", "final_rel_position")
         compare(
-            f"rvdjax {dtype} (tsit5, 1 step per period)",
+            f"rvdjax {dtype} ({sim.solver.__class__.__name__}, 1 step per period)",
             {k: getattr(tr, k) for k in keys},
             reference(sim, dtype),
             dtype,

@@ -2,8 +2,8 @@
 
 The standard workload (issue 8) is the paper scenario with its measurement noise on, a 10 s
 horizon at 100 Hz control (``sim.horizon = 10``, ``sim.dt = 0.01``: 1000 control periods of
-one ``tsit5`` step each), float32 or float64. A batch of rollouts differs in the noise key
-only (``jax.random.split``), which is the Monte Carlo the library is built for.
+one step of the default ``rk4`` solver), float32 or float64. A batch of rollouts differs in
+the noise key only (``jax.random.split``), which is the Monte Carlo the library is built for.
 
 What is timed:
 
@@ -81,9 +81,10 @@ __all__ = [
 EFFORT_WEIGHT = 0.1
 
 #: Forward batches larger than this per device run as ``lax.map`` over vmapped chunks of it
-#: (:func:`forward_fn`): on the shared 2-core test machine one vmap over 1024-4096 rollouts
-#: was intermittently 3-7x slower per rollout than chunks of 256, which never were.
-DEFAULT_CHUNK = 256
+#: (:func:`forward_fn`), which keeps the loop's working set in cache: on the 2-core test
+#: machine (2 devices, batch 4096, float32) chunks of 1024 ran at 810 rollouts/s against
+#: 700-750 for 512, 2048 or one vmap.
+DEFAULT_CHUNK = 1024
 
 #: ``rvdjax bench`` does not run a gradient whose XLA memory estimate exceeds this (bytes).
 GRAD_MAX_BYTES = 8 * 2**30
@@ -91,7 +92,7 @@ GRAD_MAX_BYTES = 8 * 2**30
 #: The quick set (``rvdjax bench --quick``).
 QUICK = {
     "dtype": "float32",
-    "batch": 256,
+    "batch": 1024,
     "grad_batch": 32,
     "scipy_rollouts": 1,
     "numpy_batch": 256,
@@ -412,17 +413,23 @@ def measure_gradient(
     max_bytes: float | None = None,
     parts=("forward", "gradient"),
     chunk: int | None = None,
+    checkpoint: bool = False,
 ) -> dict:
     """Time and memory of ``value_and_grad(objective)`` against ``objective`` alone.
 
     ``max_bytes``: do not run an executable whose XLA memory estimate exceeds it (its compile
     time and estimate are still reported). ``parts``: which of the two to measure.
     ``chunk``: :func:`objective`'s chunking, used on a single device for batches above it.
+    ``checkpoint``: run with ``Simulation.checkpoint`` (``jax.checkpoint`` on each step).
     """
+    import dataclasses
+
     import jax
 
     devices = list(jax.devices() if devices is None else devices)
     sim = simulation(scn)
+    if checkpoint:
+        sim = dataclasses.replace(sim, checkpoint=True)
     if chunk is not None and (len(devices) > 1 or batch <= chunk):
         chunk = None
     fwd, vg, batch_sh, rep = gradient_fns(devices, chunk)
@@ -436,6 +443,7 @@ def measure_gradient(
         "padded_batch": padded,
         "devices": len(devices),
         "chunk": chunk,
+        "checkpoint": bool(checkpoint),
         "n_steps": sim.n_steps,
     }
     value = gval = grads = None
@@ -1163,9 +1171,13 @@ def run_bench(
     numpy_batch: int | None = None,
     skip_grad: bool = False,
     chunk: int | None = DEFAULT_CHUNK,
+    checkpoint: bool = True,
     quiet: bool = False,
 ) -> dict:
     """Run the quick (or standard) set in this process; returns the JSON-ready result.
+
+    ``checkpoint``: the gradient runs with ``Simulation.checkpoint`` (as ``rvdjax tune``
+    does by default: memory bounded, and faster than storing every step on CPU).
 
     Headline keys: ``rollouts_per_s`` (forward, largest batch of the first dtype),
     ``scipy_rollouts_per_s``, ``speedup`` (their ratio), ``numpy_rollouts_per_s``,
@@ -1199,7 +1211,15 @@ def run_bench(
             scn = workload(dtypes[0], horizon, dt, overrides)
             _log(quiet, f"gradient {dtypes[0]} batch {b}")
             grads.append(
-                measure_gradient(scn, b, devices, repeats, max_bytes=GRAD_MAX_BYTES, chunk=chunk)
+                measure_gradient(
+                    scn,
+                    b,
+                    devices,
+                    repeats,
+                    max_bytes=GRAD_MAX_BYTES,
+                    chunk=chunk,
+                    checkpoint=checkpoint,
+                )
             )
 
     base_sim = simulation(workload("float64", horizon, dt, overrides))
@@ -1237,6 +1257,7 @@ def run_bench(
         "grad_over_forward": g_head.get("grad_over_forward") if g_head else None,
         "grad_batch": g_head["batch"] if g_head else None,
         "grad_memory_ratio": g_head.get("memory_ratio") if g_head else None,
+        "grad_checkpoint": checkpoint,
         "compile_s": head["compile_s"],
         "batch": head["batch"],
         "chunk": head["chunk"],

@@ -4,9 +4,10 @@ Commands are registered in :data:`COMMANDS` (name -> builder adding a subparser 
 ``func`` default handles it), so later ones (montecarlo, compare, tune, bench) plug in.
 
 Errors a user can fix (invalid scenario values, unknown keys, bad arguments, missing files)
-are reported as one line ``rvdjax: error: ...`` on stderr with exit status 2, never a
-traceback. Python warnings (e.g. the sampled-stability warning of ``build.simulation``) are
-printed as one line ``warning: ...`` on stderr.
+are reported as one line ``rvdjax COMMAND: error: ...`` on stderr (``rvdjax: error: ...``
+before a command is known) with exit status 2, never a traceback. Python warnings (e.g. the
+sampled-stability warning of ``build.simulation``) are printed as one line ``warning: ...`` on
+stderr. Every option's help states its default (:class:`HelpFormatter`) and its unit.
 """
 
 from __future__ import annotations
@@ -22,11 +23,20 @@ from collections.abc import Callable
 
 from rvdjax._io import atomic_write_json, atomic_write_npz
 
-__all__ = ["main", "COMMANDS", "CLIError"]
+__all__ = [
+    "main",
+    "COMMANDS",
+    "CLIError",
+    "HelpFormatter",
+    "build_parser",
+    "check_dtype",
+    "error_line",
+]
 
 PROG = "rvdjax"
 EXIT_USAGE = 2
 EXIT_FAILURE = 1
+EXIT_INTERRUPTED = 130
 
 SLIDING_PHASE_NOTE = (
     "reach_time_bound is the fixed-time bound of the reaching phase only (every s_i reaches 0 "
@@ -51,14 +61,46 @@ TRAJECTORY_KEYS = (
 
 
 class CLIError(Exception):
-    """A user error: printed as one line, exit status 2."""
+    """A user error: printed as one line, exit status 2. ``prog``: the command it came from."""
+
+    def __init__(self, message: str, prog: str | None = None):
+        super().__init__(message)
+        self.prog = prog
 
 
 class _Parser(argparse.ArgumentParser):
     """An ``ArgumentParser`` whose errors are one-line ``CLIError`` (no usage dump)."""
 
     def error(self, message: str):  # noqa: D401 - argparse API
-        raise CLIError(f"{message} (see '{self.prog} --help')")
+        raise CLIError(f"{message} (see '{self.prog} --help')", prog=self.prog)
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """Appends ``(default: X)`` to an option's help unless the help already gives its default.
+
+    Flags (``store_true``), required options and options whose default is ``None`` are left
+    as they are: their help says what happens when they are not given.
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if (
+            not action.option_strings
+            or action.required
+            or "default" in text.lower()
+            or default is None
+            or default is argparse.SUPPRESS
+            or isinstance(default, bool)
+            or default == []
+        ):
+            return text
+        return text + " (default: %(default)s)"
+
+
+def error_line(prog: str, message: object) -> str:
+    """The one-line form of a user error: ``PROG: error: MESSAGE`` (whitespace collapsed)."""
+    return f"{prog}: error: {_one_line(message)}"
 
 
 def _one_line(text: object) -> str:
@@ -89,6 +131,16 @@ def _load_scenario(path: str | None):
         raise CLIError(f"config file {path} is a directory") from None
     except OSError as exc:
         raise CLIError(f"cannot read config file {path}: {exc.strerror or exc}") from None
+
+
+def check_dtype(scn) -> None:
+    """``sim.dtype`` usable in this process (float64 needs JAX's x64 mode), else a CLIError."""
+    from rvdjax.build import resolve_dtype
+
+    try:
+        resolve_dtype(scn.sim.dtype)
+    except ValueError as exc:
+        raise CLIError(str(exc)) from None
 
 
 def _prepare_outdir(path: str) -> str:
@@ -266,6 +318,7 @@ def _cmd_simulate(args) -> int:
     for name in ("position_threshold", "attitude_threshold", "reach_threshold"):
         _check_positive("--" + name.replace("_", "-"), getattr(args, name))
     scn = _scenario_from_args(args)
+    check_dtype(scn)
     outdir = _prepare_outdir(args.out)
 
     import jax
@@ -385,16 +438,61 @@ COMMANDS: dict[str, Callable] = {
 }
 
 
+def _bench_help_notes() -> dict[str, str]:
+    """The defaults of the ``bench`` options that default to None (``run_bench`` resolves them
+    from ``bench.QUICK`` / ``bench.STANDARD``), for their help. Kept here, read from bench's own
+    constants, until ``rvdjax/bench.py`` states them itself (notes are added only to a help
+    that does not mention its default)."""
+    from rvdjax import bench
+
+    q, s = bench.QUICK, bench.STANDARD
+
+    def both(unit: str, quick, standard) -> str:
+        join = lambda v: ", ".join(map(str, v)) if isinstance(v, tuple | list) else str(v)
+        if join(quick) == join(standard):
+            return f"{unit}default: {join(quick)}"
+        return f"{unit}default: {join(quick)} with --quick, else {join(standard)}"
+
+    return {
+        "--dtype": both("", q["dtype"], " and ".join(s["dtypes"])),
+        "--batch": both("rollouts; ", q["batch"], s["batches"]),
+        "--grad-batch": both("rollouts; ", q["grad_batch"], s["grad_batches"]),
+        "--repeats": both("", q["repeats"], s["repeats"]),
+        "--scipy-rollouts": both("", q["scipy_rollouts"], s["scipy_rollouts"]),
+        "--numpy-batch": both("rollouts; ", q["numpy_batch"], s["numpy_batch"]),
+        "--out": "default: printed only",
+    }
+
+
+#: Command -> (option -> text appended to its help), for commands registered by modules
+#: whose help does not state every default.
+_HELP_NOTES: dict[str, Callable[[], dict[str, str]]] = {"bench": _bench_help_notes}
+
+
+def _add_help_notes(parser: argparse.ArgumentParser, notes: dict[str, str]) -> None:
+    for action in parser._actions:
+        for opt in action.option_strings:
+            note = notes.get(opt)
+            if note and action.help and "default" not in action.help.lower():
+                action.help = f"{action.help} ({note})"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog=PROG,
         description="JAX-accelerated, differentiable simulator for coupled spacecraft "
         "rendezvous and docking on SE(3) (fixed-time sliding-mode control).",
-        epilog="Run 'rvdjax COMMAND --help' for the options of a command.",
+        epilog="Run 'rvdjax COMMAND --help' for the options of a command (units and defaults).",
+        formatter_class=HelpFormatter,
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for build in COMMANDS.values():
         build(sub)
+    for name, p in sub.choices.items():
+        if p.formatter_class is argparse.HelpFormatter:
+            p.formatter_class = HelpFormatter
+        if name in _HELP_NOTES:
+            _add_help_notes(p, _HELP_NOTES[name]())
     return parser
 
 
@@ -402,22 +500,27 @@ def main(argv: list[str] | None = None) -> int:
     """Run the CLI with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
     from rvdjax.config import ConfigError
 
+    prog = PROG
     with warnings.catch_warnings():
         warnings.simplefilter("default", UserWarning)
         warnings.showwarning = _show_warning
         try:
             parser = build_parser()
             args = parser.parse_args(argv)
+            prog = f"{PROG} {args.command}"
             return int(args.func(args) or 0)
         except SystemExit as exc:  # --help
             return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
         except (CLIError, ConfigError) as exc:
-            print(f"{PROG}: error: {_one_line(exc)}", file=sys.stderr)
+            print(error_line(getattr(exc, "prog", None) or prog, exc), file=sys.stderr)
             return EXIT_USAGE
         except OSError as exc:  # writing the outputs
-            name = f" {exc.filename}" if exc.filename else ""
-            print(f"{PROG}: error:{name}: {exc.strerror or exc}", file=sys.stderr)
+            name = f"{exc.filename}: " if exc.filename else ""
+            print(error_line(prog, f"{name}{exc.strerror or exc}"), file=sys.stderr)
             return EXIT_FAILURE
+        except KeyboardInterrupt:
+            print(f"{prog}: interrupted", file=sys.stderr)
+            return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

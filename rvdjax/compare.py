@@ -706,7 +706,9 @@ def register_cli(subparsers):
             "config.toml. Scenario: --config, then --set."
         ),
     )
-    p.add_argument("--out", metavar="DIR", required=True, help="output directory")
+    p.add_argument(
+        "--out", metavar="DIR", required=True, help="output directory (required; created)"
+    )
     g = p.add_mutually_exclusive_group()
     g.add_argument(
         "--quick",
@@ -718,18 +720,31 @@ def register_cli(subparsers):
         action="store_true",
         help="full training budget: " + ", ".join(FULL_OVERRIDES),
     )
-    p.add_argument("--config", metavar="FILE", help="scenario TOML (default: the paper's)")
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="scenario TOML (default: the paper's, see 'rvdjax config paper')",
+    )
     p.add_argument(
         "--set",
         metavar="SECTION.KEY=VALUE",
         action="append",
         default=[],
-        help="override a scenario key, e.g. --set nn.alpha=0 (repeatable)",
+        help="override a scenario key, value parsed as TOML, e.g. --set nn.alpha=0 "
+        "(repeatable); units and ranges: 'rvdjax config paper'",
     )
-    p.add_argument("--n", type=int, metavar="N", help="rollouts per controller (default 100)")
-    p.add_argument("--seed", type=int, default=0, metavar="S", help="Monte Carlo seed (0)")
     p.add_argument(
-        "--checkpoint", metavar="FILE", help="load the networks from FILE instead of training"
+        "--n",
+        type=int,
+        metavar="N",
+        help=f"rollouts per controller (default 100; {QUICK_N} with --quick)",
+    )
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="Monte Carlo seed (default 0)")
+    p.add_argument(
+        "--checkpoint",
+        metavar="FILE",
+        help="load the networks from FILE (an rvdjax.nn checkpoint, e.g. nn_checkpoint.npz of "
+        "an earlier run) instead of training (default: train offline)",
     )
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument(
@@ -748,21 +763,21 @@ def register_cli(subparsers):
         type=float,
         default=0.1,
         metavar="M",
-        help="settling band of the port position error (m; 0.1)",
+        help="settling band of the port position error (m; default 0.1)",
     )
     p.add_argument(
         "--settle-attitude",
         type=float,
         default=0.05,
         metavar="RAD",
-        help="settling band of the attitude error (rad; 0.05)",
+        help="settling band of the attitude error (rad; default 0.05)",
     )
     p.add_argument(
         "--reach-threshold",
         type=float,
         default=1.5,
         metavar="S",
-        help="reaching band of max_i |s_i| (1.5)",
+        help="reaching band of max_i |s_i| (rad/s and m/s; default 1.5)",
     )
     p.set_defaults(func=run_cli)
     return p

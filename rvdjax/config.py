@@ -63,6 +63,7 @@ __all__ = [
     "TUNE_WHAT",
     "TUNE_BASELINES",
     "PAPER_TARGET_INERTIA",
+    "reference",
 ]
 
 
@@ -643,7 +644,9 @@ class SimConfig(_Section):
     substeps: int = _field(
         1, "int", "", "solver steps per control period", range=_Range(lo=1, lo_incl=True)
     )
-    solver: str = _field("tsit5", "str", "", "ODE solver", choices=SOLVERS)
+    solver: str = _field(
+        "rk4", "str", "", "ODE solver (fixed step; rk4: 4 stages)", choices=SOLVERS
+    )
     dtype: str = _field("float64", "str", "", "floating point precision", choices=DTYPES)
     mode: str = _field(
         "sampled",
@@ -1307,3 +1310,35 @@ _SECTIONS: dict[str, type] = {
     for f in dataclasses.fields(Scenario)  # type: ignore[misc]
 }
 assert all(cls.section == name for name, cls in _SECTIONS.items())
+
+
+def reference() -> list[dict[str, Any]]:
+    """Every key of a scenario with its metadata, in TOML order (for references and tools).
+
+    One dict per key: ``section``, ``key``, ``kind`` (float, int, bool, str, vector, matrix),
+    ``unit`` ("" or "-" when dimensionless), ``default`` (the paper scenario's value, plain
+    Python), ``default_toml`` (that value as written by :meth:`Scenario.to_toml`), ``valid``
+    (the valid range in words, as in validation messages), ``doc`` (the meaning) and
+    ``section_doc`` (the docstring of the section's class). ``docs/configuration.md`` is
+    generated from it (``docs/gen_configuration.py``).
+    """
+    rows = []
+    for name, cls in _SECTIONS.items():
+        sec = cls()
+        for f in dataclasses.fields(sec):
+            info: _Info = f.metadata[_META]
+            value = getattr(sec, f.name)
+            rows.append(
+                {
+                    "section": name,
+                    "key": f.name,
+                    "kind": info.kind,
+                    "unit": info.unit,
+                    "default": _plain(value),
+                    "default_toml": _toml_value(value),
+                    "valid": info.valid_text(f.name),
+                    "doc": info.doc,
+                    "section_doc": (cls.__doc__ or "").strip(),
+                }
+            )
+    return rows

@@ -37,6 +37,7 @@ import jax.numpy as jnp
 from jaxtyping import Array
 
 from rvdjax import lie, orbit
+from rvdjax._linalg import inverse_3x3
 
 __all__ = [
     "RigidBody",
@@ -146,7 +147,7 @@ def _cross(a, b):
 
 
 def _solve_sym(J, x):
-    return jnp.linalg.solve(J, x)
+    return inverse_3x3(J) @ x
 
 
 def target_derivatives(target: TargetState, params: PlantParams, wrench=None):

@@ -6,7 +6,13 @@ points and integrates local exponential coordinates ``zeta_t`` and ``zeta_h`` fr
     zeta_t_dot = J_r^-1(zeta_t) w_t,     zeta_h_dot = J_r^-1(zeta_h) sigma,
 
 together with the Euclidean states ``(r_t, v_t, w_t, sigma)`` by one step of a diffrax
-solver (``solver.init`` / ``solver.step``; no ``diffeqsolve`` per step). The configurations
+solver (no ``diffeqsolve`` per step). Explicit Runge-Kutta solvers are stepped from their
+diffrax Butcher tableau in one fused stage loop (``_erk_step``: the same arithmetic as
+``solver.step`` without its error estimate, dense output and FSAL evaluation); any other
+diffrax solver goes through ``solver.init`` / ``solver.step``. Since ``zeta = O(h)``,
+``J_r^-1(zeta)`` is applied as its Bernoulli series truncated at the solver's order
+(``lie.right_jacobian_inv_series``; Munthe-Kaas 1999): cross products only, and the
+method keeps its order (``tests/test_integrate.py`` measures it). The configurations
 are then mapped back, ``R_t <- R_t exp(zeta_t)``, ``h <- h exp(zeta_h)`` (re-based every
 step), so they stay on the group by construction; one Newton step of the polar
 decomposition removes the rounding drift of ``R^T R`` (it changes ``R`` at rounding level).
@@ -21,6 +27,7 @@ from collections.abc import Callable
 
 import diffrax
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -101,6 +108,45 @@ def _reconstruct(y: _Local, base: PlantState) -> PlantState:
     return PlantState(TargetState(y.r, y.v, Rt, y.omega_t), RelativeState(Rh, ph, y.sigma))
 
 
+def _combine(y0, h, coeffs, ks):
+    """``y0 + h sum_j a_j k_j`` over pytrees, skipping zero coefficients."""
+    terms = [(float(a), k) for a, k in zip(coeffs, ks, strict=False) if a != 0.0]
+
+    def leaf(y, *kl):
+        acc = None
+        for (a, _), k in zip(terms, kl, strict=True):
+            acc = a * k if acc is None else acc + a * k
+        return y if acc is None else y + h * acc
+
+    return jax.tree.map(leaf, y0, *(k for _, k in terms))
+
+
+def _erk_step(f, t0, t1, y0, tableau: diffrax.ButcherTableau):
+    """One step of an explicit Runge-Kutta method from diffrax's Butcher ``tableau``.
+
+    The same arithmetic as ``solver.step`` for that solver, without what a single fixed
+    step does not use (error estimate, dense-output coefficients, the FSAL evaluation at
+    the step's end: with ``ssal`` the last stage's input is the solution), and with every
+    stage combination written as scalar-times-array sums that XLA fuses (diffrax's
+    ``tensordot`` over a stage buffer becomes one small batched matmul per leaf and stage
+    under ``vmap``, which dominated the closed loop's time on CPU).
+    """
+    h = t1 - t0
+    ks = [f(t0 + tableau.c1 * h, y0)]
+    n = len(tableau.a_lower)
+    for i, (c, a) in enumerate(zip(tableau.c, tableau.a_lower, strict=True)):
+        yi = _combine(y0, h, a, ks)
+        if tableau.ssal and i == n - 1:
+            return yi
+        ks.append(f(t0 + float(c) * h, yi))
+    return _combine(y0, h, tableau.b_sol, ks)
+
+
+def _order(solver) -> int:
+    """The solver's order of accuracy (diffrax's ``order(terms)``; it ignores ``terms``)."""
+    return int(solver.order(None))
+
+
 def group_step(
     vector_field: Callable,
     state: PlantState,
@@ -116,15 +162,17 @@ def group_step(
     added here.
     """
 
+    order = _order(solver)
+
     def f(t, y: _Local, base):
         x = _reconstruct(y, base)
         r_dot, v_dot, wt_dot, sigma_dot = vector_field(t, x, args)
         return _Local(
             r_dot,
             v_dot,
-            lie.so3_right_jacobian_inv(y.zeta_t) @ y.omega_t,
+            lie.so3_right_jacobian_inv_series(y.zeta_t, y.omega_t, order),
             wt_dot,
-            lie.right_jacobian_inv(y.zeta_h) @ y.sigma,
+            lie.right_jacobian_inv_series(y.zeta_h, y.sigma, order),
             sigma_dot,
         )
 
@@ -138,9 +186,13 @@ def group_step(
         jnp.zeros(6, dtype),
         state.rel.sigma,
     )
-    terms = diffrax.ODETerm(f)
-    solver_state = solver.init(terms, t0, t1, y0, state)
-    y1, _, _, _, _ = solver.step(terms, t0, t1, y0, state, solver_state, made_jump=False)
+    tableau = getattr(solver, "tableau", None)
+    if isinstance(solver, diffrax.AbstractERK) and tableau is not None:
+        y1 = _erk_step(lambda t, y: f(t, y, state), t0, t1, y0, tableau)
+    else:
+        terms = diffrax.ODETerm(f)
+        solver_state = solver.init(terms, t0, t1, y0, state)
+        y1, _, _, _, _ = solver.step(terms, t0, t1, y0, state, solver_state, made_jump=False)
     x1 = _reconstruct(y1, state)
     return PlantState(
         eqx.tree_at(lambda s: s.R, x1.target, orthonormalize(x1.target.R)),

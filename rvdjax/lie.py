@@ -55,6 +55,10 @@ __all__ = [
     "left_jacobian_inv",
     "right_jacobian",
     "right_jacobian_inv",
+    "ad_apply",
+    "right_jacobian_inv_apply",
+    "right_jacobian_inv_series",
+    "so3_right_jacobian_inv_series",
 ]
 
 
@@ -237,11 +241,15 @@ def so3_log(R):
     c_pi = jnp.where(near_pi, c, -jnp.ones_like(c))
     B = 0.5 * (R + jnp.swapaxes(R, -1, -2)) - c_pi[..., None, None] * jnp.eye(3, dtype=dtype)
     diag = jnp.diagonal(B, axis1=-2, axis2=-1)
-    k = jnp.argmax(diag, axis=-1)
-    col = jnp.take_along_axis(B, k[..., None, None], axis=-1)[..., 0]  # B[:, k]
+    # B[:, argmax(diag)], selected elementwise (a gather under vmap costs far more).
+    d0, d1, d2 = diag[..., 0:1], diag[..., 1:2], diag[..., 2:3]
+    col = jnp.where(
+        (d0 >= d1) & (d0 >= d2), B[..., :, 0], jnp.where(d1 >= d2, B[..., :, 1], B[..., :, 2])
+    )
     col_norm = jnp.sqrt(jnp.maximum(_sq(col), jnp.finfo(dtype).tiny))
     n = col / col_norm[..., None]
-    sign = jnp.where(jnp.sum(n * u, axis=-1) < 0, -1.0, 1.0).astype(dtype)
+    one = jnp.ones((), dtype)
+    sign = jnp.where(jnp.sum(n * u, axis=-1) < 0, -one, one)
     s_pi = jnp.sqrt(jnp.where(near_pi, s2, jnp.ones_like(s2)))
     theta_pi = jnp.arctan2(s_pi, c_pi)
     phi_pi = (sign * theta_pi)[..., None] * n
@@ -425,3 +433,79 @@ def right_jacobian(xi):
 def right_jacobian_inv(xi):
     """``G(rho) = J_r^-1(rho)`` of ``d rho/dt = G(rho) sigma`` (NOTES 6). ``-> [..., 6, 6]``."""
     return left_jacobian_inv(-_check_last(xi, 6, "right_jacobian_inv", "a twist [omega; v]"))
+
+
+# --------------------------------------------------------------------------------------
+# Matrix-free products (cross products only): what the integrator and controller need.
+
+
+def ad_apply(xi, eta):
+    """``ad_xi eta = [w x a; v x a + w x b]``, ``xi = [w; v]``, ``eta = [a; b]``. ``[..., 6]``."""
+    w, v, a, b = xi[..., :3], xi[..., 3:], eta[..., :3], eta[..., 3:]
+    return jnp.concatenate([jnp.cross(w, a), jnp.cross(v, a) + jnp.cross(w, b)], axis=-1)
+
+
+def right_jacobian_inv_apply(xi, eta):
+    """``J_r^-1(xi) eta`` without forming the 6x6 matrix (exact, any ``|w| < 2 pi``). ``[..., 6]``.
+
+    With ``phi = -w``, ``rho = -v`` (``J_r^-1(xi) = J_l^-1(-xi)``), ``J_l^-1 = I - S/2 + d S^2``
+    and the coupling block ``Q`` of ``left_jacobian``, applied by cross products:
+    ``[Ji a; Ji b - Ji Q Ji a]``.
+    """
+    xi = _check_last(xi, 6, "right_jacobian_inv_apply", "a twist [omega; v]")
+    phi, rho = -xi[..., :3], -xi[..., 3:]
+    a, b = eta[..., :3], eta[..., 3:]
+    t2 = _sq(phi)[..., None]
+    d = _coef_d(t2)
+    X = jnp.cross
+
+    def ji(y):
+        py = X(phi, y)
+        return y - 0.5 * py + d * X(phi, py)
+
+    def q(y):  # the coupling block of left_jacobian (_se3_q) applied to y
+        Py, Fy = X(rho, y), X(phi, y)
+        FFy = X(phi, Fy)
+        FPFy = X(phi, X(rho, Fy))
+        return (
+            0.5 * Py
+            + _coef_c(t2) * (X(phi, Py) + X(rho, Fy) + FPFy)
+            + _coef_c2(t2) * (X(phi, X(phi, Py)) + X(rho, FFy) - 3 * FPFy)
+            + _coef_c3(t2) * (X(phi, X(rho, X(phi, Fy))) + X(phi, FPFy))
+        )
+
+    ja = ji(a)
+    return jnp.concatenate([ja, ji(b) - ji(q(ja))], axis=-1)
+
+
+#: ``B_k / k!`` (Bernoulli numbers, ``B_1 = -1/2``) for k = 0, 1, 2, 4, 6, 8: the series
+#: ``J_l^-1(x) = sum_k B_k / k! ad_x^k`` (odd k > 1 vanish).
+_DEXPINV = {0: 1.0, 1: -0.5, 2: 1 / 12, 4: -1 / 720, 6: 1 / 30240, 8: -1 / 1209600}
+
+
+def _dexpinv_series(ad_x, y, order: int):
+    """``sum_{k < order} B_k/k! (-ad_x)^k y``: ``J_r^-1(x) y`` to ``O(|x|^order)``."""
+    if order - 1 > max(_DEXPINV):
+        raise ValueError(f"order = {order} is invalid: need 1 <= order <= {max(_DEXPINV) + 1}")
+    out, term = y, y
+    for k in range(1, order):
+        term = -ad_x(term)
+        if k in _DEXPINV:
+            out = out + _DEXPINV[k] * term
+    return out
+
+
+def right_jacobian_inv_series(xi, eta, order: int):
+    """``J_r^-1(xi) eta`` truncated after ``ad_xi^(order-1)``: error ``O(|xi|^order |eta|)``.
+
+    This is what a Runge-Kutta-Munthe-Kaas step of order ``order`` needs for its local
+    coordinates ``xi = O(h)`` (Munthe-Kaas 1999): the truncation error is of the method's own
+    order, and for ``eta`` parallel to ``xi`` (constant twist) it is exact. Cross products
+    only (no transcendental functions). ``[..., 6]``.
+    """
+    return _dexpinv_series(lambda u: ad_apply(xi, u), eta, order)
+
+
+def so3_right_jacobian_inv_series(phi, w, order: int):
+    """SO(3) ``right_jacobian_inv_series``: ``J_r^-1(phi) w``, error ``O(|phi|^order)``."""
+    return _dexpinv_series(lambda u: jnp.cross(phi, u), w, order)

@@ -1144,25 +1144,51 @@ def register_cli(subparsers) -> argparse.ArgumentParser:
         "Rerunning the same command resumes; another configuration in an existing --out "
         "directory is an error.",
     )
-    p.add_argument("--config", metavar="FILE", help="scenario TOML (default: the paper's)")
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="scenario TOML (default: the paper's, see 'rvdjax config paper')",
+    )
     p.add_argument(
         "--set",
         metavar="SECTION.KEY=VALUE",
         action="append",
         default=[],
-        help="override a scenario key (repeatable), e.g. --set sim.horizon=10",
+        help="override a scenario key, value parsed as TOML (repeatable), e.g. --set "
+        "sim.horizon=10 (s); units and ranges: 'rvdjax config paper'",
     )
-    p.add_argument("--n", type=int, required=True, help="number of rollouts")
-    p.add_argument("--seed", type=int, default=None, help="base seed (default: sim.seed)")
+    p.add_argument(
+        "--n", type=int, required=True, metavar="N", help="number of rollouts (required)"
+    )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        metavar="S",
+        help="base seed: rollout i draws from fold_in(key(S), i) (default: sim.seed, 0 for "
+        "the paper)",
+    )
     p.add_argument(
         "--controller",
         default="smc",
         metavar="NAME",
         help=f"controller (one of: {', '.join(sorted(CONTROLLERS))}; default smc)",
     )
-    p.add_argument("--chunk-size", type=int, default=256, help="rollouts per chunk (256)")
+    p.add_argument(
+        "--chunk-size",
+        type=int,
+        default=256,
+        metavar="C",
+        help="rollouts per jitted call and per stored chunk file; bounds the memory (default "
+        "256); part of the configuration, so a resume needs the same value",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar or messages")
-    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="DIR",
+        help="output directory (required; rerun with the same arguments to resume)",
+    )
     p.add_argument(
         "--cpu-devices",
         type=int,
@@ -1203,11 +1229,14 @@ def _configure_cpu_devices(k: int | None) -> None:
 
 def run_cli(args: argparse.Namespace) -> int:
     """Run the ``montecarlo`` subcommand; returns the exit status (2: bad input, 130: SIGINT)."""
+    from rvdjax.cli import CLIError, _load_scenario, check_dtype, error_line
+
     try:
         _configure_cpu_devices(getattr(args, "cpu_devices", None))
-        scn = Scenario.load(args.config) if args.config else Scenario.paper()
+        scn = _load_scenario(args.config)
         if args.set:
             scn = scn.with_overrides(args.set)
+        check_dtype(scn)  # e.g. float64 without JAX's x64 mode: one line, not a traceback
         seed = scn.sim.seed if args.seed is None else args.seed
         res = run_montecarlo(
             scn,
@@ -1218,13 +1247,13 @@ def run_cli(args: argparse.Namespace) -> int:
             controller=args.controller,
             quiet=args.quiet,
         )
-    except (ConfigError, MonteCarloError, OSError) as exc:
-        print(f"rvdjax: error: {' '.join(str(exc).split())}", file=sys.stderr)
+    except (ConfigError, MonteCarloError, CLIError, OSError) as exc:
+        print(error_line("rvdjax montecarlo", exc), file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(
-            f"rvdjax: interrupted; finished chunks are kept in {args.out}: rerun the same "
-            "command to resume",
+            f"rvdjax montecarlo: interrupted; finished chunks are kept in {args.out}: rerun "
+            "the same command to resume",
             file=sys.stderr,
         )
         return 130

@@ -206,7 +206,7 @@ class FixedTimeSMC(eqx.Module):
         q = g.k1 * g.l1 * _smooth_abs_pow(rho, g.l1 - 1.0, eps) + g.k2 * g.l2 * _smooth_abs_pow(
             rho, g.l2 - 1.0, eps
         )
-        rho_dot = lie.right_jacobian_inv(rho) @ sigma  # G(rho) sigma
+        rho_dot = lie.right_jacobian_inv_apply(rho, sigma)  # G(rho) sigma
         a = relative_drift(meas.target, meas.rel, params.model)
         accel = -a - q * rho_dot + reaching_law(s, ks1, ks2, g.l1, g.l2)
         phi = _blockdiag_apply(params.model.chaser, accel)

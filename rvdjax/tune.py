@@ -1244,26 +1244,41 @@ def register_cli(subparsers) -> argparse.ArgumentParser:
         "tuned.toml (gains) or networks.npz (network), learning_curve.png, checkpoint.npz. "
         "Rerunning the same command resumes.",
     )
-    p.add_argument("--config", metavar="FILE", help="scenario TOML (default: the paper's)")
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="scenario TOML (default: the paper's, see 'rvdjax config paper')",
+    )
     p.add_argument(
         "--set",
         metavar="SECTION.KEY=VALUE",
         action="append",
         default=[],
-        help="override a scenario key (repeatable), e.g. --set tune.batch=64",
+        help="override a scenario key, value parsed as TOML (repeatable, after --quick), e.g. "
+        "--set tune.batch=64 (rollouts per step); the [tune] keys: docs/configuration.md",
     )
-    p.add_argument("--what", choices=["gains", "network"], help="what to tune (tune.what)")
+    p.add_argument(
+        "--what",
+        choices=["gains", "network"],
+        help="what to tune (default: tune.what, 'gains' for the paper)",
+    )
     p.add_argument(
         "--method",
         choices=list(METHODS),
         default="gradient",
         help="gradient (Adam, default) or a gradient-free baseline at equal rollout budget",
     )
-    p.add_argument("--steps", type=int, metavar="N", help="optimizer steps (tune.steps)")
+    p.add_argument(
+        "--steps",
+        type=int,
+        metavar="N",
+        help="optimizer steps, each on tune.batch fresh rollouts (default: tune.steps, 200 "
+        "for the paper, 6 with --quick)",
+    )
     p.add_argument(
         "--quick",
         action="store_true",
-        help="a small demonstration budget (a few steps, small batches, 2 s training horizon)",
+        help="a small demonstration budget: " + ", ".join(quick_overrides(Scenario.paper())),
     )
     p.add_argument(
         "--nets",
@@ -1275,10 +1290,15 @@ def register_cli(subparsers) -> argparse.ArgumentParser:
         "--max-steps",
         type=int,
         metavar="K",
-        help="stop after K steps in this session (rerun to resume)",
+        help="stop after K steps in this session, rerun to resume (default: no limit)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar or messages")
-    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="DIR",
+        help="output directory (required; rerun with the same arguments to resume)",
+    )
     p.set_defaults(func=run_cli)
     return p
 
@@ -1300,11 +1320,16 @@ def load_or_train_networks(scn: Scenario, path: str | None, quiet: bool = False)
 
 def run_cli(args: argparse.Namespace) -> int:
     """Run the ``tune`` subcommand; returns the exit status (2: bad input)."""
+    from rvdjax.cli import CLIError, _load_scenario, check_dtype, error_line
+
     try:
-        scn = Scenario.load(args.config) if args.config else Scenario.paper()
+        if args.max_steps is not None and args.max_steps < 0:
+            raise CLIError(f"--max-steps {args.max_steps} is invalid: need >= 0")
+        scn = _load_scenario(args.config)
         overrides = (quick_overrides(scn) if args.quick else []) + list(args.set)
         if overrides:
             scn = scn.with_overrides(overrides)
+        check_dtype(scn)  # e.g. float64 without JAX's x64 mode: one line, not a traceback
         what = args.what or scn.tune.what
         nets = None
         if what == "network":
@@ -1319,12 +1344,12 @@ def run_cli(args: argparse.Namespace) -> int:
             max_steps=args.max_steps,
             quiet=args.quiet,
         )
-    except (ConfigError, TuneError, OSError) as exc:
-        print(f"rvdjax: error: {' '.join(str(exc).split())}", file=sys.stderr)
+    except (ConfigError, TuneError, CLIError, OSError) as exc:
+        print(error_line("rvdjax tune", exc), file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(
-            f"rvdjax: interrupted; rerun the same command to resume from {args.out}",
+            f"rvdjax tune: interrupted; rerun the same command to resume from {args.out}",
             file=sys.stderr,
         )
         return 130

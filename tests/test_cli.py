@@ -4,6 +4,7 @@ Every ``simulate`` here uses the ideal scenario with a 1 s horizon, so the rollo
 once (the CLI's jitted function is module-level) and later runs hit the cache.
 """
 
+import argparse
 import contextlib
 import io
 import json
@@ -12,8 +13,10 @@ import os
 import shutil
 import subprocess
 import sys
+import textwrap
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -267,9 +270,161 @@ def test_bad_inputs_exit_2_with_one_line(capsys, tmp_path, argv, needle):
     assert out == ""
     lines = err.strip().splitlines()
     assert len(lines) == 1, err
-    assert lines[0].startswith("rvdjax: error: ") and needle in lines[0]
+    prog = f"rvdjax {argv[0]}" if argv[0] in cli.COMMANDS else "rvdjax"
+    assert lines[0].startswith(f"{prog}: error: ") and needle in lines[0]
     assert "Traceback" not in err
     assert not out_dir.exists()
+
+
+# Errors of the commands registered by other modules: validation only, nothing compiles.
+# (JAX is started first, so montecarlo's and bench's CPU-device setup is a no-op here.)
+COMMAND_ERRORS = [
+    (["montecarlo", "--n", "0"], "n = 0"),
+    (["montecarlo", "--n", "4", "--chunk-size", "0"], "chunk_size = 0"),
+    (["montecarlo", "--n", "4", "--set", "chaser.mass=-1"], "chaser.mass = -1.0 is invalid"),
+    (["montecarlo", "--n", "4", "--set", "chaser.nope=1"], "unknown key chaser.nope"),
+    (["montecarlo", "--n", "4", "--config", "{tmp}/missing.toml"], "config file not found"),
+    (["montecarlo", "--n", "many"], "argument --n: invalid int value"),
+    (["tune", "--steps", "0"], "steps = 0"),
+    (["tune", "--max-steps", "-1"], "--max-steps -1"),
+    (["tune", "--set", "tune.batch=0"], "tune.batch = 0"),
+    (["tune", "--config", "{tmp}/bad_syntax.toml"], "bad_syntax.toml: invalid TOML"),
+    (["tune", "--config", "{tmp}"], "is a directory"),
+    (["tune", "--what", "everything"], "argument --what: invalid choice"),
+    (["compare", "--n", "1"], "--n 1 is invalid"),
+    (["compare", "--set", "nn.gamma=2"], "nn.gamma = 2.0 is invalid"),
+    (["bench", "--batch", "0"], "--batch = 0"),
+    (["bench", "--set", "sim.solver=rk5"], "sim.solver = 'rk5' is invalid"),
+]
+
+
+@pytest.mark.parametrize("argv, needle", COMMAND_ERRORS)
+def test_command_errors_are_one_line_with_the_command(capsys, tmp_path, argv, needle):
+    jax.devices()
+    (tmp_path / "bad_syntax.toml").write_text("[controller\nl1 = 0.5\n")
+    out_dir = tmp_path / "out"
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    if argv[0] != "bench":
+        argv += ["--out", str(out_dir)]
+    rc, out, err = run(capsys, *argv)
+    assert rc == 2, err
+    assert out == ""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith(f"rvdjax {argv[0]}: error: "), lines[0]
+    assert needle in lines[0], lines[0]
+    assert not out_dir.exists()
+
+
+def test_float64_without_x64_is_one_line(tmp_path):
+    """RVDJAX_ENABLE_X64=0 (JAX's 32-bit default) and a float64 scenario: every command that
+    runs one says so in one line (a subprocess: x64 is process-wide)."""
+    script = textwrap.dedent(
+        f"""
+        import contextlib, io, sys
+        from rvdjax import cli
+        for argv in (["simulate"], ["montecarlo", "--n", "2"], ["tune"]):
+            err = io.StringIO()
+            with contextlib.redirect_stderr(err):
+                rc = cli.main([*argv, "--out", {str(tmp_path / "out")!r}])
+            print(rc, err.getvalue().strip())
+        """
+    )
+    env = {**os.environ, "RVDJAX_ENABLE_X64": "0", "JAX_PLATFORMS": "cpu"}
+    p = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300
+    )
+    assert p.returncode == 0, p.stderr
+    lines = p.stdout.strip().splitlines()
+    assert len(lines) == 3, p.stdout
+    for line, command in zip(lines, ("simulate", "montecarlo", "tune"), strict=True):
+        assert line.startswith(f"2 rvdjax {command}: error: sim.dtype = float64 needs"), line
+    assert not (tmp_path / "out").exists()
+
+
+def test_interrupt_and_write_errors_are_one_line(capsys, monkeypatch):
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    def unwritable(args):
+        raise PermissionError(13, "Permission denied", "/out/summary.json")
+
+    monkeypatch.setattr(cli, "_cmd_config", interrupted)
+    rc, out, err = run(capsys, "config", "paper")
+    assert rc == 130 and err == "rvdjax config: interrupted\n"
+    monkeypatch.setattr(cli, "_cmd_config", unwritable)
+    rc, out, err = run(capsys, "config", "paper")
+    assert rc == 1
+    assert err == "rvdjax config: error: /out/summary.json: Permission denied\n"
+
+
+def _options(parser):
+    """(command, action) for every option of every subcommand except --help."""
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    for name, p in sub.choices.items():
+        for action in p._actions:
+            if action.option_strings and not isinstance(action, argparse._HelpAction):
+                yield name, p, action
+
+
+def test_every_option_help_states_its_default():
+    """Every option that takes a value and is not required says what it defaults to, in
+    the rendered help (argparse's %-expansion included); flags default to off and the
+    repeatable --set to no override."""
+    parser = cli.build_parser()
+    assert set(parser._subparsers._group_actions[0].choices) == set(cli.COMMANDS)
+    missing = []
+    for name, p, action in _options(parser):
+        if action.nargs == 0 or action.required or action.default == []:
+            continue
+        formatter = p._get_formatter()
+        text = formatter._expand_help(action) if action.help else ""
+        if "default" not in text.lower():
+            missing.append(f"rvdjax {name} {action.option_strings[0]}: {text!r}")
+        assert "%(" not in text
+    assert not missing, "\n".join(missing)
+    for _, p, _ in _options(parser):
+        p.format_help()  # every help string formats
+
+
+def test_help_formatter_appends_defaults_only_where_missing():
+    p = cli._Parser(prog="x", formatter_class=cli.HelpFormatter)
+    p.add_argument("--a", type=float, default=0.5, help="a length (m)")
+    p.add_argument("--b", type=int, default=3, help="b count (default 3)")
+    p.add_argument("--c", default=None, help="c")
+    p.add_argument("--flag", action="store_true", help="a flag")
+    p.add_argument("--many", action="append", default=[], help="repeatable")
+    text = " ".join(p.format_help().split())
+    assert "a length (m) (default: 0.5)" in text
+    assert "b count (default 3)" in text and "(default: 3)" not in text
+    assert "--c C c --flag" in text  # nothing added to --c
+    assert "a flag (default" not in text and "repeatable (default" not in text
+
+
+@pytest.mark.parametrize(
+    "command, option, units",
+    [
+        ("simulate", "--position-threshold", "(m;"),
+        ("simulate", "--attitude-threshold", "(rad;"),
+        ("simulate", "--reach-threshold", "rad/s or m/s"),
+        ("compare", "--settle-position", "(m;"),
+        ("compare", "--settle-attitude", "(rad;"),
+        ("compare", "--reach-threshold", "rad/s and m/s"),
+        ("bench", "--horizon", "(s;"),
+        ("bench", "--dt", "(s;"),
+        ("bench", "--batch", "rollouts"),
+        ("montecarlo", "--chunk-size", "rollouts"),
+        ("montecarlo", "--n", "rollouts"),
+        ("tune", "--steps", "rollouts"),
+    ],
+)
+def test_help_gives_units(command, option, units):
+    parser = cli.build_parser()
+    for name, p, action in _options(parser):
+        if name == command and option in action.option_strings:
+            assert units in p._get_formatter()._expand_help(action)
+            return
+    raise AssertionError(f"no option {option} in rvdjax {command}")
 
 
 def test_missing_out_is_an_error(capsys):

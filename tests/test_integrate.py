@@ -476,7 +476,7 @@ def uncontrolled_simulation(dtype):
         [f"sim.dtype={jnp.dtype(dtype).name!r}".replace("'", '"'), "sim.horizon=100",
          "sim.save_every=100"]
     )  # fmt: skip
-    assert scn.sim.dt == SIM_DT and scn.sim.solver == "tsit5" and scn.sim.substeps == 1
+    assert scn.sim.dt == SIM_DT and scn.sim.solver == "rk4" and scn.sim.substeps == 1
     sim = build.simulation(scn, controller=NoControl(), warn=False)
     tr = _simulate_jit()(sim, jax.random.key(0))
     D = np.asarray(build.desired_pose(scn, jnp.float64))
@@ -495,14 +495,14 @@ def hat6(xi):
 
 def test_float32_vs_float64_closed_loop():
     """Issue acceptance test through the user path (build.simulation + closed_loop.simulate,
-    default sim.dt = 0.01 s, tsit5, no control, no disturbance, no noise): float32 within
+    default sim.dt = 0.01 s, rk4, no control, no disturbance, no noise): float32 within
     1 mm and 1e-5 rad of float64 over 10 s, within 1 cm and 1e-4 rad over 100 s.
 
-    Fails at the time of writing (library bug): closed_loop._advance steps the plant from
+    Regression test of a fixed bug: closed_loop._advance used to step the plant from
     ``ts`` to ``ts + h`` with ``ts = k dt``, and in float32 ``(k dt + dt) - k dt`` is not
     ``dt``: for t in [64, 128) s, ulp(t) = 7.6e-6 s and dt = 1310.72 ulp rounds up to 1311
-    ulp at every step (+2.1e-4 relative; -1.7e-4 in [32, 64) s). The float32 plant
-    integrates 100.003 s instead of 100 s, and the attitude is 1.3e-4 rad off at 100 s.
+    ulp at every step (+2.1e-4 relative; -1.7e-4 in [32, 64) s): the float32 plant
+    integrated 100.003 s instead of 100 s, and the attitude was 1.3e-4 rad off at 100 s.
     With exact step ends ``test_float32_vs_float64_uncontrolled`` gets 7e-6 rad.
     """
     tr64, h64 = uncontrolled_simulation(jnp.float64)
@@ -535,8 +535,8 @@ def test_group_step_dtype(solver, dtype, times):
     the state's dtype, or Python floats (weakly typed: they must not promote the state).
     The float32 rollouts above check the same on computed values.
 
-    Fails at the time of writing for float32 + Python floats (library bug): group_step
-    hands t0, t1 to ``solver.step`` uncast, diffrax makes the control ``t1 - t0`` a
+    Regression test of a fixed bug (float32 + Python floats): group_step used to hand
+    t0, t1 to ``solver.step`` uncast, diffrax makes the control ``t1 - t0`` a
     float64 array (x64 is on), and the multi-stage solvers raise in their float32 stage
     buffer while euler silently returns float64.
     """
@@ -572,3 +572,27 @@ def test_orthonormalize_and_make_solver():
         assert isinstance(itg.make_solver(name), diffrax.AbstractSolver)
     with pytest.raises(ValueError, match="solver"):
         itg.make_solver("rk45")
+
+
+# ------------------------------------------------------------- the fused explicit RK step
+
+
+@pytest.mark.parametrize("name", ["heun", "midpoint", "ralston", "bosh3", "rk4", "tsit5",
+                                  "dopri5", "dopri8"])  # fmt: skip
+def test_erk_step_is_diffrax_step(name):
+    """itg._erk_step (the fused stage loop group_step uses for explicit RK solvers) gives
+    diffrax's own solver.step to rounding, on a nonlinear pytree ODE."""
+    solver = itg.make_solver(name)
+
+    def f(t, y, args):
+        a, b = y
+        return (jnp.sin(b[0]) * a + t, jnp.stack([a[0] * a[1], jnp.cos(t * b[0]) - b[1] ** 2]))
+
+    y0 = (jnp.array([0.3, -1.2, 0.5]), jnp.array([0.7, 0.1]))
+    t0, t1 = jnp.asarray(0.2), jnp.asarray(0.45)
+    terms = diffrax.ODETerm(f)
+    state = solver.init(terms, t0, t1, y0, None)
+    ref, *_ = solver.step(terms, t0, t1, y0, None, state, made_jump=False)
+    got = itg._erk_step(lambda t, y: f(t, y, None), t0, t1, y0, solver.tableau)
+    for g, r in zip(jax.tree.leaves(got), jax.tree.leaves(ref), strict=True):
+        np.testing.assert_allclose(g, r, rtol=1e-14, atol=1e-15)

@@ -83,8 +83,13 @@ def test_log_exp_round_trip_and_near_pi():
 
 def test_so3_log_matches_scipy_logm_all_regimes():
     rng = np.random.default_rng(3)
-    thetas = np.concatenate([[0.0, 1e-9, 1e-4, 0.05], rng.uniform(0, np.pi - 1e-3, 60),
-                             [np.pi / 2, 2.0, 2.2, 2.5, 3.0, np.pi - 1e-3]])
+    thetas = np.concatenate(
+        [
+            [0.0, 1e-9, 1e-4, 0.05],
+            rng.uniform(0, np.pi - 1e-3, 60),
+            [np.pi / 2, 2.0, 2.2, 2.5, 3.0, np.pi - 1e-3],
+        ]
+    )
     axis = rng.normal(size=(len(thetas), 3))
     axis /= np.linalg.norm(axis, axis=1, keepdims=True)
     phis = thetas[:, None] * axis
@@ -155,10 +160,12 @@ def test_jacobian_identities(samples):
     np.testing.assert_allclose(lie.left_jacobian_inv(xi) @ Jl, eye, atol=1e-11)
     w = xi[:, :3]
     e3 = np.broadcast_to(np.eye(3), (len(w), 3, 3))
-    np.testing.assert_allclose(lie.so3_left_jacobian_inv(w) @ lie.so3_left_jacobian(w), e3,
-                               atol=1e-12)
-    np.testing.assert_allclose(lie.so3_right_jacobian_inv(w) @ lie.so3_right_jacobian(w), e3,
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        lie.so3_left_jacobian_inv(w) @ lie.so3_left_jacobian(w), e3, atol=1e-12
+    )
+    np.testing.assert_allclose(
+        lie.so3_right_jacobian_inv(w) @ lie.so3_right_jacobian(w), e3, atol=1e-12
+    )
     # SO(3) blocks of the SE(3) Jacobians.
     np.testing.assert_allclose(Jl[:, :3, :3], lie.so3_left_jacobian(w), atol=1e-14)
 
@@ -287,11 +294,14 @@ def test_series_branch_accuracy_near_switch(dtype):
     for x in xi[::8]:
         h = 1e-7
         T0inv = np.linalg.inv(sla.expm(np_hat(x)))
-        cols = [np_vee((sla.expm(np_hat(x + h * e)) - sla.expm(np_hat(x - h * e))) @ T0inv
-                       / (2 * h)) for e in np.eye(6)]
+        cols = [
+            np_vee((sla.expm(np_hat(x + h * e)) - sla.expm(np_hat(x - h * e))) @ T0inv / (2 * h))
+            for e in np.eye(6)
+        ]
         ref.append(np.array(cols).T)
-    np.testing.assert_allclose(np.asarray(Jl, np.float64)[::8], np.array(ref),
-                               atol=5e-6 if dtype == jnp.float32 else 1e-8)
+    np.testing.assert_allclose(
+        np.asarray(Jl, np.float64)[::8], np.array(ref), atol=5e-6 if dtype == jnp.float32 else 1e-8
+    )
 
 
 # ------------------------------------------------------------------ batching and shapes
@@ -350,6 +360,53 @@ def test_property_Ad(g, xi):
 
 
 _round_trip = jax.jit(lambda x: lie.log(lie.exp(x)))
-_ad_pair = jax.jit(
-    lambda T, xi: (lie.Ad(T) @ xi, lie.vee(T @ lie.hat(xi) @ lie.inverse(T)))
-)
+_ad_pair = jax.jit(lambda T, xi: (lie.Ad(T) @ xi, lie.vee(T @ lie.hat(xi) @ lie.inverse(T))))
+
+
+# ----------------------------------------------------------------- matrix-free products
+
+
+def test_ad_apply_and_right_jacobian_inv_apply_match_matrices():
+    """The cross-product forms equal the 6x6 matrices (themselves checked against scipy and
+    finite differences above), over the whole angle range including near pi."""
+    rng = np.random.default_rng(7)
+    xi = random_twists(200, rng)
+    eta = rng.normal(size=(200, 6))
+    x, e = jnp.asarray(xi), jnp.asarray(eta)
+    np.testing.assert_allclose(
+        lie.ad_apply(x, e), np.einsum("nij,nj->ni", lie.ad(x), eta), atol=1e-13
+    )
+    G = np.einsum("nij,nj->ni", lie.right_jacobian_inv(x), eta)
+    np.testing.assert_allclose(lie.right_jacobian_inv_apply(x, e), G, rtol=1e-11, atol=1e-11)
+    g32 = lie.right_jacobian_inv_apply(jnp.asarray(xi, jnp.float32), jnp.asarray(eta, jnp.float32))
+    assert g32.dtype == jnp.float32
+    np.testing.assert_allclose(g32, G, rtol=2e-4, atol=2e-4)
+
+
+@pytest.mark.parametrize("order", [1, 2, 3, 4, 5, 6, 8])
+def test_right_jacobian_inv_series_has_its_order(order):
+    """``J_r^-1(xi) eta`` truncated after ``ad^(order-1)`` has error O(|xi|^order): halving
+    ``xi`` divides the error by ~2^order (a wrong Bernoulli coefficient or sign breaks it).
+    Odd orders above 2 gain one (B_3 = B_5 = ... = 0): 3 and 5 behave like 4 and 6."""
+    rng = np.random.default_rng(3)
+    xi = rng.normal(size=(50, 6))
+    eta = rng.normal(size=(50, 6))
+    expect = order + 1 if order in (3, 5) else order
+    errs = []
+    for s in (0.2, 0.1):
+        x = jnp.asarray(s * xi)
+        ref = np.einsum("nij,nj->ni", lie.right_jacobian_inv(x), eta)
+        se3 = np.abs(lie.right_jacobian_inv_series(x, jnp.asarray(eta), order) - ref).max()
+        ref3 = np.einsum("nij,nj->ni", lie.so3_right_jacobian_inv(x[:, :3]), eta[:, :3])
+        so3 = np.abs(lie.so3_right_jacobian_inv_series(x[:, :3], jnp.asarray(eta[:, :3]), order)
+                     - ref3).max()  # fmt: skip
+        errs.append((se3, so3))
+    (e1, f1), (e2, f2) = errs
+    assert e2 > 1e-15 and f2 > 1e-15  # above rounding, so the ratio means something
+    assert abs(np.log2(e1 / e2) - expect) < 0.35
+    assert abs(np.log2(f1 / f2) - expect) < 0.35
+    # exact for a constant twist (eta parallel to xi): every ad term vanishes
+    x = jnp.asarray(0.3 * xi)
+    np.testing.assert_allclose(lie.right_jacobian_inv_series(x, x, order), x, atol=1e-15)
+    with pytest.raises(ValueError, match="order"):
+        lie.right_jacobian_inv_series(x, x, 10)
