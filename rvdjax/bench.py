@@ -93,7 +93,7 @@ GRAD_MAX_BYTES = 8 * 2**30
 QUICK = {
     "dtype": "float32",
     "batch": 1024,
-    "grad_batch": 32,
+    "grad_batch": 128,
     "scipy_rollouts": 1,
     "numpy_batch": 256,
     "repeats": 3,
@@ -249,19 +249,36 @@ def forward_fn(devices, chunk: int | None = None):
 
 
 def gradient_fns(devices, chunk: int | None = None):
-    """``(objective_fn, value_and_grad_fn, batch_sharding, replicated)`` over ``devices``."""
+    """``(objective_fn, value_and_grad_fn, batch_sharding, replicated)`` over ``devices``.
+
+    Data parallel: each device differentiates the mean over its share of the keys
+    (``shard_map``) and the shares are averaged once (``pmean``). Left to ``jit``'s
+    partitioner, the gradient w.r.t. the replicated gains was reduced across devices inside
+    the backward loop, and 2 devices ran the gradient only ~1.3x faster than one.
+    """
     import functools
 
     import jax
+    from jax.sharding import PartitionSpec as P
 
     key = (tuple(devices), chunk)
     if key not in _GRADIENT:
         batch, rep = _mesh(devices)
-        shard = {"in_shardings": (rep, rep, batch), "out_shardings": rep}
         obj = functools.partial(objective, chunk=chunk)
+
+        def data_parallel(f):
+            g = jax.shard_map(
+                lambda gains, sim, keys: jax.lax.pmean(f(gains, sim, keys), "batch"),
+                mesh=batch.mesh,
+                in_specs=(P(), P(), P("batch")),
+                out_specs=P(),
+                check_vma=False,  # diffrax's internal loops carry unvarying values
+            )
+            return jax.jit(g, in_shardings=(rep, rep, batch), out_shardings=rep)
+
         _GRADIENT[key] = (
-            jax.jit(obj, **shard),
-            jax.jit(jax.value_and_grad(obj), **shard),
+            data_parallel(obj),
+            data_parallel(jax.value_and_grad(obj)),
             batch,
             rep,
         )
@@ -1357,12 +1374,37 @@ def register_cli(subparsers) -> argparse.ArgumentParser:
             "full sweeps see benchmarks/README.md."
         ),
     )
+    q, s = QUICK, STANDARD
+
+    def sets(quick, standard) -> str:
+        j = lambda v: ", ".join(map(str, v)) if isinstance(v, tuple | list) else str(v)
+        if j(quick) == j(standard):
+            return f"default: {j(quick)}"
+        return f"default: {j(quick)} with --quick, else {j(standard)}"
+
     p.add_argument("--quick", action="store_true", help="the quick set")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    p.add_argument("--out", metavar="FILE", help="also write the JSON result to FILE")
-    p.add_argument("--dtype", choices=["float32", "float64"], help="only this dtype")
-    p.add_argument("--batch", type=int, metavar="N", help="only this forward batch size")
-    p.add_argument("--grad-batch", type=int, metavar="N", help="only this gradient batch size")
+    p.add_argument(
+        "--out", metavar="FILE", help="also write the JSON result to FILE (default: print only)"
+    )
+    p.add_argument(
+        "--dtype",
+        choices=["float32", "float64"],
+        help=f"only this dtype ({sets(q['dtype'], ' and '.join(s['dtypes']))})",
+    )
+    p.add_argument(
+        "--batch",
+        type=int,
+        metavar="N",
+        help=f"only this forward batch size (rollouts; {sets(q['batch'], s['batches'])})",
+    )
+    p.add_argument(
+        "--grad-batch",
+        type=int,
+        metavar="N",
+        help="only this gradient batch size "
+        f"(rollouts; {sets(q['grad_batch'], s['grad_batches'])})",
+    )
     p.add_argument("--no-grad", action="store_true", help="skip the gradient measurement")
     p.add_argument(
         "--chunk",
@@ -1383,11 +1425,26 @@ def register_cli(subparsers) -> argparse.ArgumentParser:
         metavar="SECTION.KEY=VALUE",
         action="append",
         default=[],
-        help='override a scenario key of the workload (repeatable), e.g. --set sim.solver="rk4"',
+        help='override a scenario key of the workload (repeatable), e.g. --set sim.solver="tsit5"',
     )
-    p.add_argument("--repeats", type=int, metavar="N", help="timed calls after the first (3)")
-    p.add_argument("--scipy-rollouts", type=int, metavar="N", help="solve_ivp rollouts (0: skip)")
-    p.add_argument("--numpy-batch", type=int, metavar="N", help="numpy RK4 batch (0: skip)")
+    p.add_argument(
+        "--repeats",
+        type=int,
+        metavar="N",
+        help=f"timed calls after the first ({sets(q['repeats'], s['repeats'])})",
+    )
+    p.add_argument(
+        "--scipy-rollouts",
+        type=int,
+        metavar="N",
+        help=f"solve_ivp rollouts (0: skip; {sets(q['scipy_rollouts'], s['scipy_rollouts'])})",
+    )
+    p.add_argument(
+        "--numpy-batch",
+        type=int,
+        metavar="N",
+        help=f"numpy RK4 batch (rollouts; 0: skip; {sets(q['numpy_batch'], s['numpy_batch'])})",
+    )
     p.add_argument(
         "--cpu-devices",
         type=int,

@@ -438,45 +438,6 @@ COMMANDS: dict[str, Callable] = {
 }
 
 
-def _bench_help_notes() -> dict[str, str]:
-    """The defaults of the ``bench`` options that default to None (``run_bench`` resolves them
-    from ``bench.QUICK`` / ``bench.STANDARD``), for their help. Kept here, read from bench's own
-    constants, until ``rvdjax/bench.py`` states them itself (notes are added only to a help
-    that does not mention its default)."""
-    from rvdjax import bench
-
-    q, s = bench.QUICK, bench.STANDARD
-
-    def both(unit: str, quick, standard) -> str:
-        join = lambda v: ", ".join(map(str, v)) if isinstance(v, tuple | list) else str(v)
-        if join(quick) == join(standard):
-            return f"{unit}default: {join(quick)}"
-        return f"{unit}default: {join(quick)} with --quick, else {join(standard)}"
-
-    return {
-        "--dtype": both("", q["dtype"], " and ".join(s["dtypes"])),
-        "--batch": both("rollouts; ", q["batch"], s["batches"]),
-        "--grad-batch": both("rollouts; ", q["grad_batch"], s["grad_batches"]),
-        "--repeats": both("", q["repeats"], s["repeats"]),
-        "--scipy-rollouts": both("", q["scipy_rollouts"], s["scipy_rollouts"]),
-        "--numpy-batch": both("rollouts; ", q["numpy_batch"], s["numpy_batch"]),
-        "--out": "default: printed only",
-    }
-
-
-#: Command -> (option -> text appended to its help), for commands registered by modules
-#: whose help does not state every default.
-_HELP_NOTES: dict[str, Callable[[], dict[str, str]]] = {"bench": _bench_help_notes}
-
-
-def _add_help_notes(parser: argparse.ArgumentParser, notes: dict[str, str]) -> None:
-    for action in parser._actions:
-        for opt in action.option_strings:
-            note = notes.get(opt)
-            if note and action.help and "default" not in action.help.lower():
-                action.help = f"{action.help} ({note})"
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog=PROG,
@@ -488,11 +449,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for build in COMMANDS.values():
         build(sub)
-    for name, p in sub.choices.items():
+    for p in sub.choices.values():
         if p.formatter_class is argparse.HelpFormatter:
             p.formatter_class = HelpFormatter
-        if name in _HELP_NOTES:
-            _add_help_notes(p, _HELP_NOTES[name]())
     return parser
 
 
