@@ -1392,19 +1392,25 @@ def register_cli(subparsers) -> argparse.ArgumentParser:
         choices=["float32", "float64"],
         help=f"only this dtype ({sets(q['dtype'], ' and '.join(s['dtypes']))})",
     )
-    p.add_argument(
-        "--batch",
-        type=int,
-        metavar="N",
-        help=f"only this forward batch size (rollouts; {sets(q['batch'], s['batches'])})",
+    counts = (  # option, help ({} = its default), key in QUICK, key in STANDARD
+        ("--batch", "only this forward batch size (rollouts; {})", "batch", "batches"),
+        (
+            "--grad-batch",
+            "only this gradient batch size (rollouts; {})",
+            "grad_batch",
+            "grad_batches",
+        ),
+        ("--repeats", "timed calls after the first ({})", "repeats", "repeats"),
+        (
+            "--scipy-rollouts",
+            "solve_ivp rollouts (0: skip; {})",
+            "scipy_rollouts",
+            "scipy_rollouts",
+        ),
+        ("--numpy-batch", "numpy RK4 batch (rollouts; 0: skip; {})", "numpy_batch", "numpy_batch"),
     )
-    p.add_argument(
-        "--grad-batch",
-        type=int,
-        metavar="N",
-        help="only this gradient batch size "
-        f"(rollouts; {sets(q['grad_batch'], s['grad_batches'])})",
-    )
+    for opt, text, kq, ks in counts:
+        p.add_argument(opt, type=int, metavar="N", help=text.format(sets(q[kq], s[ks])))
     p.add_argument("--no-grad", action="store_true", help="skip the gradient measurement")
     p.add_argument(
         "--chunk",
@@ -1426,24 +1432,6 @@ def register_cli(subparsers) -> argparse.ArgumentParser:
         action="append",
         default=[],
         help='override a scenario key of the workload (repeatable), e.g. --set sim.solver="tsit5"',
-    )
-    p.add_argument(
-        "--repeats",
-        type=int,
-        metavar="N",
-        help=f"timed calls after the first ({sets(q['repeats'], s['repeats'])})",
-    )
-    p.add_argument(
-        "--scipy-rollouts",
-        type=int,
-        metavar="N",
-        help=f"solve_ivp rollouts (0: skip; {sets(q['scipy_rollouts'], s['scipy_rollouts'])})",
-    )
-    p.add_argument(
-        "--numpy-batch",
-        type=int,
-        metavar="N",
-        help=f"numpy RK4 batch (rollouts; 0: skip; {sets(q['numpy_batch'], s['numpy_batch'])})",
     )
     p.add_argument(
         "--cpu-devices",

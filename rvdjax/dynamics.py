@@ -37,7 +37,6 @@ import jax.numpy as jnp
 from jaxtyping import Array
 
 from rvdjax import lie, orbit
-from rvdjax._linalg import inverse_3x3
 
 __all__ = [
     "RigidBody",
@@ -53,6 +52,7 @@ __all__ = [
     "configuration_error",
     "chaser_position_eci_offset",
     "port_error",
+    "inverse_3x3",
 ]
 
 
@@ -144,6 +144,20 @@ class PlantState(eqx.Module):
 
 def _cross(a, b):
     return jnp.cross(a, b)
+
+
+def inverse_3x3(J):
+    """``J^-1`` of a nonsingular 3x3 matrix by its adjugate. ``[..., 3, 3]``.
+
+    Rows ``a, b, c`` of ``J``: ``J^-1 = [b x c, c x a, a x b] / (a . (b x c))`` (columns).
+    Elementwise, so it fuses under ``vmap`` (a batched LU is a library call per step); for
+    the inertia tensors it is applied to (symmetric positive definite, validated at the
+    boundary) it is as accurate as a solve.
+    """
+    a, b, c = J[..., 0, :], J[..., 1, :], J[..., 2, :]
+    bc, ca, ab = jnp.cross(b, c), jnp.cross(c, a), jnp.cross(a, b)
+    det = jnp.sum(a * bc, axis=-1)[..., None, None]
+    return jnp.stack([bc, ca, ab], axis=-1) / det
 
 
 def _solve_sym(J, x):

@@ -542,14 +542,12 @@ def test_initial_target_orbit_matches_elements(nu_deg):
 def test_inverse_3x3_matches_numpy():
     """The adjugate inverse used for the Euler equations equals numpy's inverse (float64
     and float32) on random symmetric positive definite tensors, batched."""
-    from rvdjax._linalg import inverse_3x3
-
     rng = np.random.default_rng(5)
     A = rng.normal(size=(64, 3, 3))
     J = A @ np.swapaxes(A, -1, -2) + 0.1 * np.eye(3)
     ref = np.linalg.inv(J)
-    np.testing.assert_allclose(inverse_3x3(jnp.asarray(J)), ref, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(dyn.inverse_3x3(jnp.asarray(J)), ref, rtol=1e-10, atol=1e-12)
     cond = np.linalg.cond(J)
-    got32 = np.asarray(inverse_3x3(jnp.asarray(J, jnp.float32)), float)
+    got32 = np.asarray(dyn.inverse_3x3(jnp.asarray(J, jnp.float32)), float)
     err = np.abs(got32 - ref).max(axis=(1, 2)) / np.abs(ref).max(axis=(1, 2))
     assert np.all(err < 20 * cond * np.finfo(np.float32).eps)
