@@ -153,22 +153,35 @@ def header(title: str, env: dict, extra: Sequence[str] = ()) -> str:
 
 
 def write(out: str | os.PathLike, name: str, data: dict, markdown: str, figure=None) -> list[Path]:
-    """Write ``name.json``, ``name.md`` (and ``name.png`` from a matplotlib figure)."""
+    """Write ``name.json``, ``name.md`` (and ``name.png`` from a matplotlib figure), each
+    atomically (``gpu.py`` rewrites them after every step)."""
+    from rvdjax._io import atomic_write
     from rvdjax.bench import _clean
 
     d = Path(out)
     d.mkdir(parents=True, exist_ok=True)
     paths = [d / f"{name}.json", d / f"{name}.md"]
-    paths[0].write_text(json.dumps(_clean(data), indent=2, allow_nan=False) + "\n")
-    paths[1].write_text(markdown.rstrip() + "\n")
+    atomic_write(paths[0], (json.dumps(_clean(data), indent=2, allow_nan=False) + "\n").encode())
+    atomic_write(paths[1], (markdown.rstrip() + "\n").encode())
     if figure is not None:
-        p = d / f"{name}.png"
-        figure.savefig(p, dpi=120, bbox_inches="tight")
-        paths.append(p)
+        import io
+
         import matplotlib.pyplot as plt
 
+        buf = io.BytesIO()
+        figure.savefig(buf, format="png", dpi=120, bbox_inches="tight")
         plt.close(figure)
+        paths.append(d / f"{name}.png")
+        atomic_write(paths[2], buf.getvalue())
     return paths
+
+
+def report(out: str | os.PathLike, name: str, data: dict, markdown: str, figure=None) -> int:
+    """:func:`write` the results, print the markdown, log the paths; exit status 0."""
+    paths = write(out, name, data, markdown, figure)
+    print(markdown)
+    log("wrote " + ", ".join(map(str, paths)))
+    return 0
 
 
 def figure(ncols: int = 1, width: float = 6.0, height: float = 4.2):

@@ -300,11 +300,7 @@ def main(argv=None) -> int:
         "forward": rows,
         "baselines": base,
     }
-    md = markdown(data)
-    paths = common.write(args.out, "forward", data, md, plot(data))
-    print(md)
-    common.log("wrote " + ", ".join(map(str, paths)))
-    return 0
+    return common.report(args.out, "forward", data, markdown(data), plot(data))
 
 
 if __name__ == "__main__":

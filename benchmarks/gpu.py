@@ -318,11 +318,7 @@ def main(argv=None) -> int:
     else:
         data["skipped"].append("host-CPU baselines")
     data["elapsed_s"] = budget.elapsed()
-    md = markdown(data)
-    paths = common.write(args.out, "gpu", data, md, plot(data))
-    print(md)
-    common.log("wrote " + ", ".join(map(str, paths)))
-    return 0
+    return common.report(args.out, "gpu", data, markdown(data), plot(data))
 
 
 if __name__ == "__main__":

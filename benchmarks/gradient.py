@@ -333,11 +333,7 @@ def main(argv=None) -> int:
         "runs": runs,
         "memory_vs_horizon": mem,
     }
-    md = markdown(data)
-    paths = common.write(args.out, "gradient", data, md, plot(data))
-    print(md)
-    common.log("wrote " + ", ".join(map(str, paths)))
-    return 0
+    return common.report(args.out, "gradient", data, markdown(data), plot(data))
 
 
 if __name__ == "__main__":

@@ -199,11 +199,7 @@ def main(argv=None) -> int:
         **res,
         "horizon_fit": fits,
     }
-    md = markdown(data)
-    paths = common.write(args.out, "scaling", data, md, plot(data))
-    print(md)
-    common.log("wrote " + ", ".join(map(str, paths)))
-    return 0
+    return common.report(args.out, "scaling", data, markdown(data), plot(data))
 
 
 if __name__ == "__main__":

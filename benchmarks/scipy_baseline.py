@@ -206,11 +206,7 @@ def main(argv=None) -> int:
         "numpy": numpy_rows,
         "accuracy": acc,
     }
-    md = markdown(data)
-    paths = common.write(args.out, "scipy_baseline", data, md, plot(data))
-    print(md)
-    common.log("wrote " + ", ".join(map(str, paths)))
-    return 0
+    return common.report(args.out, "scipy_baseline", data, markdown(data), plot(data))
 
 
 if __name__ == "__main__":

@@ -46,6 +46,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rvdjax._io import atomic_write_json, json_value
+
 __all__ = [
     "EFFORT_WEIGHT",
     "QUICK",
@@ -1162,16 +1164,13 @@ def _log(quiet: bool, msg: str) -> None:
 
 
 def _clean(x):
-    """JSON-ready: drop private keys, numpy scalars -> Python, non-finite floats -> null."""
+    """JSON-ready (``_io.json_value``: numpy -> Python, non-finite -> null), without the
+    private (``_``-prefixed) keys the measurements use internally."""
     if isinstance(x, dict):
         return {k: _clean(v) for k, v in x.items() if not str(k).startswith("_")}
     if isinstance(x, list | tuple):
         return [_clean(v) for v in x]
-    if isinstance(x, np.generic):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
+    return json_value(x)
 
 
 def run_bench(
@@ -1454,6 +1453,7 @@ def _positive(name: str, v, allow_zero: bool = False):
 
 def run_cli(args: argparse.Namespace) -> int:
     """Run ``rvdjax bench``; returns the exit status (2 for invalid arguments)."""
+    from rvdjax.cli import error_line
     from rvdjax.config import ConfigError
 
     try:
@@ -1478,23 +1478,19 @@ def run_cli(args: argparse.Namespace) -> int:
             quiet=args.quiet or args.json,
         )
     except (ValueError, ConfigError) as exc:
-        print(f"rvdjax bench: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        print(error_line("rvdjax bench", exc), file=sys.stderr)
         return 2
-    text = json.dumps(result, allow_nan=False)
     if args.out:
-        with open(args.out, "w") as f:
-            f.write(json.dumps(result, indent=2, allow_nan=False) + "\n")
-    print(text if args.json else format_text(result))
+        atomic_write_json(args.out, result)
+    print(json.dumps(result, allow_nan=False) if args.json else format_text(result))
     return 0
 
 
 def main(argv=None) -> int:
     """``python -m rvdjax.bench [--quick] [--json] ...`` (same options as ``rvdjax bench``)."""
-    parser = argparse.ArgumentParser(prog="rvdjax")
-    sub = parser.add_subparsers(dest="command", required=True)
-    register_cli(sub)
-    args = parser.parse_args(["bench", *(sys.argv[1:] if argv is None else argv)])
-    return args.func(args)
+    from rvdjax import cli
+
+    return cli.main(["bench", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ __all__ = [
     "COMMANDS",
     "CLIError",
     "HelpFormatter",
+    "add_scenario_args",
     "build_parser",
     "check_dtype",
     "error_line",
@@ -133,6 +134,27 @@ def _load_scenario(path: str | None):
         raise CLIError(f"cannot read config file {path}: {exc.strerror or exc}") from None
 
 
+def add_scenario_args(parser: argparse.ArgumentParser, set_example: str) -> None:
+    """``--config FILE`` and the repeatable ``--set SECTION.KEY=VALUE`` every command that
+    builds a scenario takes (read back by ``_load_scenario`` and ``Scenario.with_overrides``).
+    ``set_example``: the command's own example, e.g. ``"--set sim.dt=0.001 (s)"``."""
+    parser.add_argument(
+        "--config",
+        metavar="FILE",
+        help="scenario TOML file (default: the paper scenario, see 'rvdjax config paper'); "
+        "missing keys take their defaults",
+    )
+    parser.add_argument(
+        "--set",
+        metavar="SECTION.KEY=VALUE",
+        action="append",
+        default=[],
+        help=f"override one scenario key, value parsed as TOML, e.g. {set_example}; "
+        "repeatable; units and ranges are listed by 'rvdjax config paper' and "
+        "docs/configuration.md",
+    )
+
+
 def check_dtype(scn) -> None:
     """``sim.dtype`` usable in this process (float64 needs JAX's x64 mode), else a CLIError."""
     from rvdjax.build import resolve_dtype
@@ -206,21 +228,7 @@ def _add_simulate(sub) -> None:
             "--ideal, --no-noise, --set, --mode, --seed."
         ),
     )
-    p.add_argument(
-        "--config",
-        metavar="FILE",
-        help="scenario TOML file (default: the paper scenario, see 'rvdjax config paper'); "
-        "missing keys take their defaults",
-    )
-    p.add_argument(
-        "--set",
-        metavar="SECTION.KEY=VALUE",
-        action="append",
-        default=[],
-        help="override one scenario key, value parsed as TOML, e.g. --set sim.dt=0.001 "
-        "(s) or --set controller.ks1=[1,1,1,2,2,2]; repeatable; units and ranges are listed "
-        "by 'rvdjax config paper'",
-    )
+    add_scenario_args(p, "--set sim.dt=0.001 (s) or --set controller.ks1=[1,1,1,2,2,2]")
     p.add_argument(
         "--seed",
         type=int,

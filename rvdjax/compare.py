@@ -691,6 +691,8 @@ def summary_lines(result: Mapping[str, Any]) -> list[str]:
 
 def register_cli(subparsers):
     """Add the ``compare`` subcommand to an ``argparse`` subparsers object."""
+    from rvdjax.cli import add_scenario_args
+
     p = subparsers.add_parser(
         "compare",
         help="fixed-time SMC vs NN-tuned SMC: figures, Monte Carlo metrics, claims check",
@@ -720,19 +722,7 @@ def register_cli(subparsers):
         action="store_true",
         help="full training budget: " + ", ".join(FULL_OVERRIDES),
     )
-    p.add_argument(
-        "--config",
-        metavar="FILE",
-        help="scenario TOML (default: the paper's, see 'rvdjax config paper')",
-    )
-    p.add_argument(
-        "--set",
-        metavar="SECTION.KEY=VALUE",
-        action="append",
-        default=[],
-        help="override a scenario key, value parsed as TOML, e.g. --set nn.alpha=0 "
-        "(repeatable); units and ranges: 'rvdjax config paper'",
-    )
+    add_scenario_args(p, "--set nn.alpha=0")
     p.add_argument(
         "--n",
         type=int,

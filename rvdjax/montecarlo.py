@@ -1137,6 +1137,8 @@ def load_trajectories(out: str | os.PathLike[str]) -> dict[str, np.ndarray]:
 
 def register_cli(subparsers) -> argparse.ArgumentParser:
     """Add the ``montecarlo`` subcommand to an ``argparse`` subparsers object."""
+    from rvdjax.cli import add_scenario_args
+
     p = subparsers.add_parser(
         "montecarlo",
         help="run (or resume) a Monte Carlo sweep",
@@ -1144,19 +1146,7 @@ def register_cli(subparsers) -> argparse.ArgumentParser:
         "Rerunning the same command resumes; another configuration in an existing --out "
         "directory is an error.",
     )
-    p.add_argument(
-        "--config",
-        metavar="FILE",
-        help="scenario TOML (default: the paper's, see 'rvdjax config paper')",
-    )
-    p.add_argument(
-        "--set",
-        metavar="SECTION.KEY=VALUE",
-        action="append",
-        default=[],
-        help="override a scenario key, value parsed as TOML (repeatable), e.g. --set "
-        "sim.horizon=10 (s); units and ranges: 'rvdjax config paper'",
-    )
+    add_scenario_args(p, "--set sim.horizon=10 (s)")
     p.add_argument(
         "--n", type=int, required=True, metavar="N", help="number of rollouts (required)"
     )
@@ -1265,11 +1255,9 @@ def run_cli(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m rvdjax.montecarlo --n N --out DIR ...`` (same options as the subcommand)."""
-    parser = argparse.ArgumentParser(prog="rvdjax")
-    sub = parser.add_subparsers(dest="command", required=True)
-    register_cli(sub)
-    args = parser.parse_args(["montecarlo", *(sys.argv[1:] if argv is None else argv)])
-    return args.func(args)
+    from rvdjax import cli
+
+    return cli.main(["montecarlo", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

@@ -1237,6 +1237,8 @@ def plot_learning_curve(history: Mapping, path, title: str = "") -> None:
 
 def register_cli(subparsers) -> argparse.ArgumentParser:
     """Add the ``tune`` subcommand to an ``argparse`` subparsers object."""
+    from rvdjax.cli import add_scenario_args
+
     p = subparsers.add_parser(
         "tune",
         help="tune the SMC gains or the gain network by gradients through noisy rollouts",
@@ -1247,19 +1249,7 @@ def register_cli(subparsers) -> argparse.ArgumentParser:
         "tuned.toml (gains) or networks.npz (network), learning_curve.png, checkpoint.npz. "
         "Rerunning the same command resumes.",
     )
-    p.add_argument(
-        "--config",
-        metavar="FILE",
-        help="scenario TOML (default: the paper's, see 'rvdjax config paper')",
-    )
-    p.add_argument(
-        "--set",
-        metavar="SECTION.KEY=VALUE",
-        action="append",
-        default=[],
-        help="override a scenario key, value parsed as TOML (repeatable, after --quick), e.g. "
-        "--set tune.batch=64 (rollouts per step); the [tune] keys: docs/configuration.md",
-    )
+    add_scenario_args(p, "--set tune.batch=64 (rollouts per step; applied after --quick)")
     p.add_argument(
         "--what",
         choices=["gains", "network"],
@@ -1376,11 +1366,9 @@ def run_cli(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m rvdjax.tune --out DIR ...`` (same options as the subcommand)."""
-    parser = argparse.ArgumentParser(prog="rvdjax")
-    sub = parser.add_subparsers(dest="command", required=True)
-    register_cli(sub)
-    args = parser.parse_args(["tune", *(sys.argv[1:] if argv is None else argv)])
-    return args.func(args)
+    from rvdjax import cli
+
+    return cli.main(["tune", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":
