@@ -4,6 +4,8 @@
 
 1. ``rvdjax simulate`` (the paper scenario, noise on): Figs. 2-5 side by side,
    ``docs/img/paper_figs2-5.png``, and the 3-D approach, ``docs/img/approach_3d.png``;
+   ``rvdjax simulate --preset realistic``: its approach in the corridor and its actuators,
+   ``docs/img/realistic_approach.png`` and ``docs/img/realistic_flight.png``;
 2. ``rvdjax montecarlo --n 64`` (the paper's dispersions, 20 s): the envelope,
    ``docs/img/montecarlo_envelope.png``, and the bundle of approach paths,
    ``docs/img/montecarlo_approach.png``;
@@ -77,6 +79,9 @@ def main(argv: list[str] | None = None) -> int:
         _rvdjax(SIMULATE, work / "paper")
         paper_figures(work / "paper")
         _save(Image.open(work / "paper" / "approach_3d.png"), "approach_3d.png", 700)
+        _rvdjax(["simulate", "--preset", "realistic"], work / "realistic")
+        _save(Image.open(work / "realistic" / "approach_3d.png"), "realistic_approach.png", 700)
+        _save(Image.open(work / "realistic" / "flight.png"), "realistic_flight.png", 900)
         _rvdjax(MONTECARLO, work / "montecarlo")
         _save(Image.open(work / "montecarlo" / "envelope.png"), "montecarlo_envelope.png", 825)
         mc_approach = Image.open(work / "montecarlo" / "approach_3d.png")

@@ -236,8 +236,9 @@ def memory_profile(scn: Scenario, batch: int, horizons, run_default: bool, quiet
         idx = jnp.arange(batch, dtype=jnp.int32)
         key = jax.random.key(s.tune.seed)
         t0 = time.perf_counter()
-        compiled = tune.loss_and_grad.lower(theta, problem, key, idx, jnp.asarray(1.0)).compile()
-        mem = bench.xla_memory(getattr(compiled, "compiled", compiled))  # eqx wraps jax's
+        lowered, args = tune.lower_loss_and_grad(theta, problem, key, idx, 1.0)
+        compiled = lowered.compile()
+        mem = bench.xla_memory(compiled)
         rec = {
             "horizon_s": h,
             "n_steps": problem.sim.n_steps,
@@ -252,9 +253,7 @@ def memory_profile(scn: Scenario, batch: int, horizons, run_default: bool, quiet
             rss0 = bench.rss_mb()
             have = bench.reset_peak_rss()
             t1 = time.perf_counter()
-            (_, (J, _)), g = jax.block_until_ready(
-                compiled(theta, problem, key, idx, jnp.asarray(1.0))
-            )
+            (_, (J, _)), g = jax.block_until_ready(compiled(*args))
             rec.update(
                 run_s=time.perf_counter() - t1,
                 rss_before_mb=rss0,

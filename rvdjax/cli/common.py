@@ -12,7 +12,9 @@ import tempfile
 
 from rvdjax._errors import UserError
 from rvdjax.config import PRESETS, Scenario, preset
+from rvdjax.sim import distributed
 from rvdjax.sim.build import resolve_dtype
+from rvdjax.sim.devices import configure_cpu_devices
 
 __all__ = [
     "CLIError",
@@ -29,6 +31,8 @@ __all__ = [
     "check_outdir",
     "check_outfile",
     "prepare_outdir",
+    "add_device_args",
+    "start_devices",
 ]
 
 
@@ -203,3 +207,48 @@ def prepare_outdir(path: str) -> str:
         raise CLIError(f"--out {path}: cannot create directory: {exc.strerror or exc}") from None
     _probe(path, f"--out {path}")
     return path
+
+
+def add_device_args(parser: argparse.ArgumentParser) -> None:
+    """``--cpu-devices K`` and the multi-process options ``--coordinator HOST:PORT
+    --num-processes P --process-id I [--init-timeout S]`` (read by :func:`start_devices`)."""
+    parser.add_argument(
+        "--cpu-devices",
+        type=int,
+        default=None,
+        metavar="K",
+        help="expose K CPU devices to shard over (default: one per CPU core, when JAX has not "
+        "started yet and XLA_FLAGS does not set it; no effect on accelerators)",
+    )
+    g = parser.add_argument_group(
+        "multi-process (jax.distributed; docs/distributed.md)",
+        "run the same command in P processes, one per host, with --out on a shared file "
+        "system; without these options a Slurm or Open MPI launch of P > 1 tasks is detected",
+    )
+    g.add_argument(
+        "--coordinator",
+        metavar="HOST:PORT",
+        help="address of process 0, the same in every process (default: none, one process)",
+    )
+    g.add_argument(
+        "--num-processes", type=int, metavar="P", help="number of processes (default: none)"
+    )
+    g.add_argument(
+        "--process-id", type=int, metavar="I", help="this process, 0 <= I < P (default: none)"
+    )
+    g.add_argument(
+        "--init-timeout",
+        type=int,
+        default=distributed.DEFAULT_TIMEOUT,
+        metavar="S",
+        help="seconds to wait for every process to join",
+    )
+
+
+def start_devices(args: argparse.Namespace) -> int:
+    """Set up the CPU devices and join the multi-process job of :func:`add_device_args`'s
+    options, before JAX's first operation; returns the process count."""
+    configure_cpu_devices(args.cpu_devices)
+    return distributed.initialize(
+        args.coordinator, args.num_processes, args.process_id, timeout=args.init_timeout
+    )

@@ -5,10 +5,16 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from rvdjax.cli.common import CLIError, add_scenario_args, check_outdir, scenario_from_args
+from rvdjax.cli.common import (
+    CLIError,
+    add_device_args,
+    add_scenario_args,
+    check_outdir,
+    scenario_from_args,
+    start_devices,
+)
 from rvdjax.control import networks
 from rvdjax.sim.build import CONTROLLERS, resolve_dtype
-from rvdjax.sim.devices import configure_cpu_devices
 from rvdjax.studies.montecarlo import one_line, run_montecarlo
 
 __all__ = ["register", "run"]
@@ -67,14 +73,7 @@ def register(sub) -> argparse.ArgumentParser:
         metavar="DIR",
         help="output directory (required; rerun with the same arguments to resume)",
     )
-    p.add_argument(
-        "--cpu-devices",
-        type=int,
-        default=None,
-        metavar="K",
-        help="expose K CPU devices to shard over (default: one per CPU core, when JAX has not "
-        "started yet and XLA_FLAGS does not set it; no effect on accelerators)",
-    )
+    add_device_args(p)
     p.set_defaults(
         func=run,
         interrupted=lambda a: (
@@ -86,7 +85,7 @@ def register(sub) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``rvdjax montecarlo``; returns the exit status."""
-    configure_cpu_devices(args.cpu_devices)
+    start_devices(args)
     scn = scenario_from_args(args)
     seed = scn.sim.seed if args.seed is None else args.seed
     check_outdir(args.out)

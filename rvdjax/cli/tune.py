@@ -5,12 +5,16 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import jax
+
 from rvdjax.cli.common import (
     CLIError,
+    add_device_args,
     add_scenario_args,
     check_outdir,
     load_scenario,
     scenario_from_args,
+    start_devices,
 )
 from rvdjax.config import Scenario
 from rvdjax.studies import tune
@@ -74,6 +78,7 @@ def register(sub) -> argparse.ArgumentParser:
         metavar="DIR",
         help="output directory (required; rerun with the same arguments to resume)",
     )
+    add_device_args(p)
     p.set_defaults(func=run, interrupted=lambda a: f"rerun the same command to resume from {a.out}")
     return p
 
@@ -82,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
     """Run ``rvdjax tune``; returns the exit status."""
     if args.max_steps is not None and args.max_steps < 0:
         raise CLIError(f"--max-steps {args.max_steps} is invalid: need >= 0")
+    start_devices(args)
     pre = quick_overrides(load_scenario(args.config, args.preset)) if args.quick else []
     scn = scenario_from_args(args, pre)
     what = args.what or scn.tune.what
@@ -99,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
         quiet=args.quiet,
     )
-    if not args.quiet:
+    if not args.quiet and jax.process_index() == 0:
         m = res.metrics
         pc = m["validation_paired_change"]
         se = lambda x: "n/a" if x is None else f"{x:.3g}"

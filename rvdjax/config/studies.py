@@ -166,6 +166,7 @@ class TuneConfig(Section):
     + weight_delta_v delta_v + weight_torque_impulse torque_impulse
     + weight_force_chattering force_chattering + weight_torque_chattering torque_chattering
     + weight_limit int sum_i [max(0, |F_i| / force_limit - 1) + max(0, |M_i| / torque_limit - 1)] dt
+    + weight_corridor int (lateral distance beyond the corridor, inside the keep-out sphere) dt
     (integrals over the recorded samples, every control period, or every record_every in
     training; delta_v, torque_impulse and the chattering of force and torque at full rate, see
     rvdjax.sim.closed_loop).
@@ -191,6 +192,12 @@ class TuneConfig(Section):
         1e-4, "s/(N m)", "the torque's chattering (total variation of M per second)"
     )
     weight_limit: float = _weight(1.0, "1/s", "the integral of the relative actuator excess")
+    weight_corridor: float = _weight(
+        0.0,
+        "1/(m s)",
+        "the integral of the port's lateral distance beyond the corridor inside the keep-out "
+        "sphere",
+    )
     force_limit: float = field(
         500.0,
         "float",

@@ -70,6 +70,7 @@ from jaxtyping import Array, ArrayLike, Float, Real
 from rvdjax.control.base import Controller, ControllerState, Measurement
 from rvdjax.control.guidance import Guidance, Plan, make_plan, reference
 from rvdjax.core import lie
+from rvdjax.core.actuators import saturate
 from rvdjax.core.dynamics import PlantParams, RigidBody, relative_drift
 
 __all__ = [
@@ -222,10 +223,12 @@ def _blockdiag_apply(body, x):
 class FixedTimeSMC(Controller):
     """The paper's fixed-time SMC (Eq. 16-18 corrected), optionally tracking the approach
     reference (``guided``) and with the saturation-aware reaching law (``saturation_aware``);
-    module doc. The interface is ``rvdjax.control.base.Controller``."""
+    module doc. ``smooth``: its own saturations by ``rvdjax.core.actuators.soft_clip`` (for
+    gradients, with smooth actuators). The interface is ``rvdjax.control.base.Controller``."""
 
     guided: bool = eqx.field(static=True, default=False)
     saturation_aware: bool = eqx.field(static=True, default=False)
+    smooth: bool = eqx.field(static=True, default=False)
 
     def init(self, params: SMCParams, dtype) -> ControllerState:
         z = jnp.zeros(6, dtype)
@@ -308,11 +311,12 @@ class FixedTimeSMC(Controller):
                     jnp.broadcast_to(params.force_limit / body.mass, (3,)),
                 ]
             )
-            room = jnp.maximum(lim - jnp.abs(base), 0.0)
-            r = jnp.clip(r, -room, room)
+            tiny = jnp.finfo(lim.dtype).tiny ** 0.5
+            room = jnp.maximum(lim - jnp.abs(base), tiny)
+            r = saturate(r, room, self.smooth)
         phi = _blockdiag_apply(body, base + r)
-        torque = jnp.clip(phi[:3], -params.torque_limit, params.torque_limit)
-        force = jnp.clip(phi[3:], -params.force_limit, params.force_limit)
+        torque = saturate(phi[:3], params.torque_limit, self.smooth)
+        force = saturate(phi[3:], params.force_limit, self.smooth)
         return force, torque, s
 
     def __call__(

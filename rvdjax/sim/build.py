@@ -235,7 +235,11 @@ CONTROLLERS: MappingProxyType[str, type[Controller]] = MappingProxyType(
 
 def _smc(scn: Scenario) -> FixedTimeSMC:
     c = scn.controller
-    return FixedTimeSMC(guided=scn.guidance.enabled, saturation_aware=c.reaching_saturation)
+    return FixedTimeSMC(
+        guided=scn.guidance.enabled,
+        saturation_aware=c.reaching_saturation,
+        smooth=scn.actuators.smooth,
+    )
 
 
 def _build_smc(scn: Scenario, dtype, nets, online) -> tuple[Controller, Any]:

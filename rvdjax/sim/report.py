@@ -68,8 +68,7 @@ def _limits_text(scn: Scenario, m: dict) -> str:
         f"paper's gains command a peak force of {m['max_force']:.3g} N (a torque of "
         f"{m['max_torque']:.3g} N m) on a {scn.chaser.mass:g} kg chaser, when the initial "
         f"|s| is large: the reaching law commands ks2 sig^l2(s) of acceleration; real "
-        f"thrusters give a few N (controller.force_limit and torque_limit saturate the "
-        f"command)"
+        f"thrusters give a few N: see --preset realistic for a chaser that could fly"
     )
 
 

@@ -215,6 +215,7 @@ EXPECTED_DEFAULTS = {
         weight_force_chattering=1e-4,
         weight_torque_chattering=1e-4,
         weight_limit=1.0,
+        weight_corridor=0.0,
         force_limit=500.0,
         torque_limit=100.0,
         steps=200,

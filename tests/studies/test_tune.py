@@ -206,7 +206,9 @@ def test_rollouts_and_objective_match_the_monte_carlo_sweep():
     assert np.all(ev["terms"][:, 6] > 0) and np.all(mc["max_force"] > SCN.tune.force_limit)
     w = np.asarray(problem.weights)
     np.testing.assert_allclose(ev["objective"], ev["terms"] @ w, rtol=1e-14)
-    assert w.tolist() == [1.0, 10.0, 0.1, 0.01, 1e-4, 1e-4, 1.0]
+    assert w.tolist() == [1.0, 10.0, 0.1, 0.01, 1e-4, 1e-4, 1.0, 0.0]
+    # the corridor term: the paper's approach runs into the keep-out sphere from outside it
+    assert np.all(ev["terms"][:, 7] >= 0)
 
 
 @pytest.mark.parametrize("method", ["cmaes", "random"])
@@ -304,3 +306,56 @@ def test_auto_record_every_and_config_validation():
         TuneConfig(weight_position=-1.0)
     s = Scenario.paper().with_overrides(["tune.force_limit=inf", "tune.record_every=0"])
     assert Scenario.from_toml(s.to_toml()) == s
+
+
+def test_gradients_through_the_smooth_saturations_match_finite_differences():
+    """The flight-like preset trains on its smooth surrogate (soft_clip for the thruster and
+    wheel limits, no pulses): 3 s of it with the torque saturated throughout (35 deg of
+    initial attitude error against 0.2 N m), the gradient of the objective w.r.t. every free
+    gain is finite, nonzero and matches central differences (the hard clip's would be 0)."""
+    from rvdjax.config import preset
+
+    scn = tune.smooth_surrogate(preset("realistic"))
+    assert scn.actuators.smooth and not scn.actuators.pwm
+    assert tune.smooth_surrogate(scn) == scn and tune.smooth_surrogate(SCN) == SCN
+    scn = scn.with_overrides(["sim.horizon=3", "sim.solver=euler", "tune.record_every=1"])
+    problem = tune.make_problem(scn, "gains", checkpoint=False)
+    theta = tune.initial_theta(problem)
+    (_, (_, terms)), g = tune.loss_and_grad(theta, problem, KEY, IDX, ONE)
+    gf = np.asarray(ravel_pytree(g)[0])
+    assert np.all(np.isfinite(gf)) and np.count_nonzero(gf) >= 12
+    sim = problem.sim
+    tr = jax.jit(jax.vmap(lambda i: tune.objective._rollout(problem, theta, KEY, i)[1]))(IDX)
+    # the wheels saturate: soft_clip at the controller's limit and again at the wheels'
+    # pins the torque at 0.174 N m, below the hard 0.2 N m
+    assert np.max(np.abs(np.asarray(tr.torque))) == pytest.approx(0.1743, abs=1e-3)
+    assert float(sim.actuators.torque_max) == 0.2
+    rng = np.random.default_rng(5)
+    dirs = [rng.standard_normal(gf.size) for _ in range(2)]
+    fd = _central(problem, theta, dirs, 1e-5)
+    ad = np.array([gf @ v for v in dirs])
+    np.testing.assert_allclose(ad, fd, rtol=1e-4)
+
+
+def test_corridor_term_is_the_lateral_excess_inside_the_keep_out_sphere():
+    """Hand-made port positions against the cone, the sphere and the capture envelope in
+    numpy (the last position: 2 cm off axis at the port, docked, so exempt)."""
+    import types
+
+    from rvdjax import build
+    from rvdjax.config import preset
+
+    c = build.criteria(preset("realistic"))  # 10 deg, 5 m, port at [1, 0, 0], axis x
+    d = np.array(
+        [[2.0, 0.1, 0.0], [2.0, 1.0, 0.0], [-0.5, 0.3, 0.0], [20.0, 9.0, 0.0], [0.0, 0.02, 0.0]]
+    )
+    got = np.asarray(tune.objective.corridor_excess(types.SimpleNamespace(rel_position=d), c))
+    tan = math.tan(math.radians(10.0))
+    lat = np.hypot(d[:, 1], d[:, 2])
+    inside = 1 / (1 + np.exp(-(5.0 - np.linalg.norm(d + [1.0, 0, 0], axis=1)) / 0.1))
+    r_dock = float(c.dock_position)  # 0.05 m
+    outside = 1 / (1 + np.exp(-(np.linalg.norm(d, axis=1) - r_dock) / (0.1 * r_dock)))
+    want = np.maximum(lat - tan * np.maximum(d[:, 0], 0), 0) * inside * outside
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-300)
+    assert got[0] == 0.0 and got[1] > 0.6 and got[2] > 0.2 and got[3] < 1e-30
+    assert got[4] < 0.02 * 0.01  # docked: under a hundredth of its lateral offset

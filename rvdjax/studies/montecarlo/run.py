@@ -8,19 +8,21 @@ rollout order), ``envelope.npz``, ``summary.json`` (``summary.summarize``) and t
 ``envelope.png``, ``hist_settling_time.png``, ``hist_delta_v.png``. Files are
 byte-reproducible (fixed zip timestamps).
 
-Multi-host. Run the same script in every process, with ``out`` on a shared file system::
+Multi-process (``rvdjax.sim.distributed``, ``docs/distributed.md``). Run the same command or
+script in every process, with ``out`` on a shared file system::
 
-    jax.distributed.initialize(coordinator_address="host0:1234", num_processes=P,
-                               process_id=p)          # (or the cluster's auto-detection)
-    run_montecarlo(scn, n, seed=s, chunk_size=c, out="/shared/run")
+    rvdjax montecarlo ... --out /shared/run --coordinator host0:1234 --num-processes P \
+        --process-id p                          # or distributed.initialize(...) in Python
 
 Process ``p`` of ``P`` owns the chunks ``k`` with ``k % P == p`` and runs them on its own
 local devices (``jax.local_devices()``: no cross-host collectives inside a chunk), writing its
 own chunk files; process 0 creates the directory and the manifest and keeps it up to date;
 all processes meet at barriers (``multihost_utils.sync_global_devices``) before and after the
-sweep, then process 0 writes the results and the others read them back. The chunk layout
-depends on ``chunk_size`` only, so a rerun resumes from whatever chunks exist, whatever the
-process or device count.
+sweep, then process 0 writes the results and the others read them back. Draws depend on the
+seed and the rollout index only and the chunk layout on ``chunk_size`` only, so the results
+do not depend on ``P`` (bit for bit when every device runs as many rollouts per chunk; to
+rounding, ~1e-10 relative, otherwise) and a rerun resumes from whatever chunks exist,
+whatever the process or device count of the run that stored them.
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ from rvdjax.plots.approach import approach_3d
 from rvdjax.plots.studies import montecarlo_figures
 from rvdjax.sim import build
 from rvdjax.sim.criteria import noise_floor, reach_band
+from rvdjax.sim.distributed import barrier
 from rvdjax.sim.report import criteria_note
 from rvdjax.sim.resources import RECORD_VALUES, check_fits, trajectory_bytes
 from rvdjax.studies.montecarlo import store
@@ -267,7 +270,7 @@ def run_montecarlo(
     if outdir is not None:
         if pidx == 0:
             manifest = store.prepare_dir(outdir, manifest, scn_toml, cleanup=pcount == 1)
-        _barrier(pcount, "rvdjax.montecarlo.start")
+        barrier("rvdjax.montecarlo.start")
         if pidx != 0:
             manifest = store.prepare_dir(outdir, manifest, scn_toml, cleanup=False)
         for c in owned:
@@ -325,7 +328,7 @@ def run_montecarlo(
     info = (scn, n, seed, chunk_size, name, chash, band_np, band_how, floor)
     if outdir is None:
         return _finalize(info, (memory[c] for c in range(n_chunks)), None, timing)
-    _barrier(pcount, "rvdjax.montecarlo.done")
+    barrier("rvdjax.montecarlo.done")
     if pidx == 0:
         chunks = (
             store.load_chunk(outdir / store.chunk_name(c), chash, c, *bounds[c])
@@ -333,17 +336,10 @@ def run_montecarlo(
         )
         result = _finalize(info, chunks, outdir, timing)
         store.update_manifest(outdir, manifest, complete=True)
-    _barrier(pcount, "rvdjax.montecarlo.final")
+    barrier("rvdjax.montecarlo.final")
     if pidx != 0:
         result = load_results(outdir)
     return result
-
-
-def _barrier(pcount: int, name: str) -> None:
-    if pcount > 1:
-        from jax.experimental import multihost_utils
-
-        multihost_utils.sync_global_devices(name)
 
 
 def _finalize(info, chunks, outdir, timing) -> MonteCarloResult:

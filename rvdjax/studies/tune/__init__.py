@@ -11,6 +11,7 @@ from rvdjax.studies.tune.objective import (
     evaluate,
     initial_theta,
     loss_and_grad,
+    lower_loss_and_grad,
     make_problem,
     objective_terms,
     population_objective,
@@ -32,6 +33,7 @@ from rvdjax.studies.tune.run import (
     load_or_train_networks,
     quick_overrides,
     run,
+    smooth_surrogate,
 )
 
 __all__ = [
@@ -55,6 +57,7 @@ __all__ = [
     "objective_terms",
     "batch_objective",
     "loss_and_grad",
+    "lower_loss_and_grad",
     "population_objective",
     "evaluate",
     "CMAState",
@@ -63,6 +66,7 @@ __all__ = [
     "cma_tell",
     "TuneResult",
     "run",
+    "smooth_surrogate",
     "quick_overrides",
     "load_or_train_networks",
 ]

@@ -8,13 +8,20 @@ per rollout (:func:`objective_terms`, weights in ``[tune]``)::
     J = w_p int |port error| dt + w_a int angle(E) dt + w_dv delta_v + w_ti torque_impulse
         + w_fc force_chattering + w_tc torque_chattering
         + w_lim int sum_i [max(0, |F_i|/F_lim - 1) + max(0, |M_i|/M_lim - 1)] dt
+        + w_cor int max(0, lateral - tan(alpha) max(0, along)) inside(t) dt
 
 The error integrals use the trapezoidal rule on the recorded samples (and the final state),
 the limit excess the rectangle rule; ``delta_v``, ``torque_impulse`` and the chattering of the
 force (N/s) and of the torque (N m/s) are the closed loop's full-rate integrals (chattering
 over the fixed window after the default gains' reaching-time bound, for every candidate
-alike). Every term is made dimensionless by its weight's unit: no two quantities of
-different units are added.
+alike). The corridor term is the port's lateral distance (m) beyond the approach corridor's
+cone (half-angle ``alpha`` about the docking axis, apex at the target port; ``along`` and
+``lateral``: the port error's components along and across the axis), weighted by a smooth
+indicator of being inside the keep-out sphere, ``inside = sigmoid((R - |p|) / 0.1 m)``, and
+one of being outside the capture envelope (``sigmoid((|d| - r_dock) / (0.1 r_dock))``, the
+metric's exemption of the docked port): the differentiable counterpart of the corridor
+violation of ``rvdjax.sim.metrics``. Every term is made dimensionless by its weight's unit:
+no two quantities of different units are added.
 """
 
 from __future__ import annotations
@@ -26,13 +33,17 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import PartitionSpec as P
+from jaxtyping import Array, Float
 
 from rvdjax._errors import UserError
 from rvdjax.config import ConfigError, DispersionConfig, NNConfig, Scenario, TuneConfig
 from rvdjax.control.networks import Networks
-from rvdjax.core.numerics import safe_norm
+from rvdjax.core.numerics import safe_norm, safe_sqrt
 from rvdjax.sim import build, closed_loop
 from rvdjax.sim.criteria import noise_floor, reach_band
+from rvdjax.sim.devices import BATCH_AXIS, batch_shardings
+from rvdjax.sim.metrics import Criteria
 from rvdjax.studies.dispersion import dispersed_rollout, make_draws
 from rvdjax.studies.montecarlo.rollout import rollout_metrics
 from rvdjax.studies.tune.params import auto_record_every, free_to_gains, gains_to_free
@@ -47,6 +58,7 @@ __all__ = [
     "objective_terms",
     "batch_objective",
     "loss_and_grad",
+    "lower_loss_and_grad",
     "population_objective",
     "evaluate",
 ]
@@ -60,6 +72,7 @@ TERMS = (
     "force_chattering",
     "torque_chattering",
     "limit",
+    "corridor",
 )
 
 
@@ -71,14 +84,16 @@ class Problem(eqx.Module):
     """One tuning objective: a base rollout plus how parameters enter it (a pytree).
 
     ``sim``: the nominal simulation (horizon, ``save_every = record_every``, ``checkpoint``)
-    with the controller's initial parameters; ``weights`` ``[6]`` (:data:`TERMS`);
-    ``limits`` ``[2]``: force and torque limit of the excess penalty. Static: ``scn`` (the
-    resolved scenario of this horizon; its ``[dispersion]`` gives the draws) and ``what``.
+    with the controller's initial parameters; ``weights`` ``[8]`` (:data:`TERMS`);
+    ``limits`` ``[2]``: force and torque limit of the excess penalty; ``crit``: the corridor's
+    geometry (``rvdjax.sim.build.criteria``). Static: ``scn`` (the resolved scenario of this
+    horizon; its ``[dispersion]`` gives the draws) and ``what``.
     """
 
     sim: closed_loop.Simulation
     weights: jax.Array
     limits: jax.Array
+    crit: Criteria
     scn: Scenario = eqx.field(static=True)
     what: str = eqx.field(static=True)
 
@@ -136,9 +151,11 @@ def make_problem(
             t.weight_force_chattering,
             t.weight_torque_chattering,
             t.weight_limit,
+            t.weight_corridor,
         ]
     )
-    return Problem(sim, weights, c([t.force_limit, t.torque_limit]), scn_h, what)
+    limits = c([t.force_limit, t.torque_limit])
+    return Problem(sim, weights, limits, build.criteria(scn_h, dtype), scn_h, what)
 
 
 def initial_theta(problem: Problem):
@@ -156,8 +173,23 @@ def controller_params(problem: Problem, theta):
     return eqx.tree_at(lambda q: q.nets.gain, p, dict(theta))
 
 
-def objective_terms(tr: closed_loop.Trajectory, sim: closed_loop.Simulation, limits):
-    """The unweighted terms (:data:`TERMS`) of one rollout, ``[7]`` (module doc)."""
+def corridor_excess(tr: closed_loop.Trajectory, c: Criteria) -> Float[Array, " N"]:
+    """Per record: the port's lateral distance beyond the corridor's cone (m) times the
+    smooth indicators of being inside the keep-out sphere and outside the capture envelope
+    (module doc); 0 inside the corridor."""
+    d = tr.rel_position
+    along = d @ c.axis
+    lateral = safe_norm(d - along[:, None] * c.axis)
+    tan = safe_sqrt(1.0 - c.corridor_cos**2) / c.corridor_cos
+    inside = jax.nn.sigmoid((c.keep_out_radius - safe_norm(d + c.target_port)) / 0.1)
+    uncaptured = jax.nn.sigmoid((safe_norm(d) - c.dock_position) / (0.1 * c.dock_position))
+    return jax.nn.relu(lateral - tan * jax.nn.relu(along)) * inside * uncaptured
+
+
+def objective_terms(
+    tr: closed_loop.Trajectory, sim: closed_loop.Simulation, limits, crit: Criteria
+):
+    """The unweighted terms (:data:`TERMS`) of one rollout, ``[8]`` (module doc)."""
     h = sim.dt * sim.save_every
     pos = safe_norm(tr.rel_position)
     att = tr.attitude_error
@@ -177,72 +209,176 @@ def objective_terms(tr: closed_loop.Trajectory, sim: closed_loop.Simulation, lim
             tr.force_chattering,
             tr.torque_chattering,
             h * jnp.sum(excess),
+            h * jnp.sum(corridor_excess(tr, crit)),
         ]
     )
 
 
 def _rollout(problem: Problem, theta, base_key, index):
-    """``(terms [7], trajectory)`` of rollout ``index`` with free parameters ``theta``."""
+    """``(terms [8], trajectory)`` of rollout ``index`` with free parameters ``theta``."""
     sim = eqx.tree_at(lambda s: s.params, problem.sim, controller_params(problem, theta))
     d = problem.scn.dispersion
     tr, _ = dispersed_rollout(sim, make_draws(problem.scn), d, base_key, index)
-    return objective_terms(tr, sim, problem.limits), tr
+    return objective_terms(tr, sim, problem.limits, problem.crit), tr
 
 
 def batch_objective(problem: Problem, theta, base_key, indices):
-    """Per-rollout objective ``J`` ``[B]`` and terms ``[B, 7]`` of rollouts ``indices``."""
+    """Per-rollout objective ``J`` ``[B]`` and terms ``[B, 8]`` of rollouts ``indices``."""
     terms = jax.vmap(lambda i: _rollout(problem, theta, base_key, i)[0])(indices)
     return terms @ problem.weights, terms
 
 
-@eqx.filter_jit
-def loss_and_grad(theta, problem: Problem, base_key, indices, scale):
-    """``((mean J / scale, (J [B], terms [B, 7])), grad)`` of the batch (jitted)."""
-
-    def loss(th):
-        J, terms = batch_objective(problem, th, base_key, indices)
-        return jnp.mean(J) / scale, (J, terms)
-
-    return jax.value_and_grad(loss, has_aux=True)(theta)
-
-
-@eqx.filter_jit
-def _evaluate_chunk(theta, problem: Problem, base_key, indices, band):
-    def one(i):
-        terms, tr = _rollout(problem, theta, base_key, i)
-        out = rollout_metrics(tr, build.criteria(problem.scn), band)
-        out.update(terms=terms, objective=terms @ problem.weights)
-        return out
-
-    return jax.vmap(one)(indices)
+def _over_mesh(indices, devs, pad_with_first: bool):
+    """``(indices padded to a multiple of the device count, weights, batch sharding)``: real
+    rollouts weigh ``1/B``, padding 0. ``pad_with_first``: pad with copies
+    of the first index (a gradient's padding must not bring a diverged rollout of its own),
+    else with the following indices."""
+    idx = np.asarray(indices, np.int32).reshape(-1)
+    b = idx.shape[0]
+    pad = (-b) % len(devs)
+    more = np.full(pad, idx[0]) if pad_with_first else idx[-1] + 1 + np.arange(pad)
+    idx = np.concatenate([idx, more.astype(np.int32)])
+    w = np.concatenate([np.full(b, 1.0 / b), np.zeros(pad)])
+    return idx, w, batch_shardings(devs)[0]
 
 
-@eqx.filter_jit
-def population_objective(thetas, problem: Problem, base_key, indices):
-    """``[P, B]`` objectives of ``P`` stacked candidates on the same rollouts (jitted)."""
-    return jax.vmap(lambda th: batch_objective(problem, th, base_key, indices)[0])(thetas)
+def _global(x: np.ndarray, sharding):
+    """``x`` (the same in every process) as an array of ``sharding``, which may span
+    several processes (each process fills its own devices' parts)."""
+    return jax.make_array_from_callback(x.shape, sharding, lambda i: x[i])
 
 
-def evaluate(problem: Problem, theta, seed: int, n: int, *, chunk: int = 256) -> dict:
+_MESH_FNS: dict = {}
+
+
+def _mesh_fn(kind: str, devs):
+    """The jitted ``shard_map`` of one tuning computation over the 1-axis mesh of ``devs``
+    (cached per kind and devices): each device scores its part of the batch, sums are
+    ``psum``-ed and per-rollout outputs gathered, so every process gets the same replicated
+    result."""
+    key = (kind, tuple(devs))
+    if key in _MESH_FNS:
+        return _MESH_FNS[key]
+    ax = BATCH_AXIS
+    gather = lambda x: jax.lax.all_gather(x, ax, axis=0, tiled=True)
+
+    if kind == "grad":
+
+        def local(theta, problem, base_key, scale, indices, w):
+            def loss(th):
+                J, terms = batch_objective(problem, th, base_key, indices)
+                return jnp.sum(w * J) / scale, (J, terms)
+
+            (val, (J, terms)), g = jax.value_and_grad(loss, has_aux=True)(theta)
+            val, g = jax.lax.psum((val, g), ax)
+            return (val, (gather(J), gather(terms))), g
+
+        specs = (P(), P(), P(), P(), P(ax), P(ax))
+    elif kind == "population":
+
+        def local(thetas, problem, base_key, indices):
+            J = jax.vmap(lambda th: batch_objective(problem, th, base_key, indices)[0])(thetas)
+            return jax.lax.all_gather(J, ax, axis=1, tiled=True)
+
+        specs = (P(), P(), P(), P(ax))
+    else:
+
+        def local(theta, problem, base_key, band, indices):
+            def one(i):
+                terms, tr = _rollout(problem, theta, base_key, i)
+                out = rollout_metrics(tr, build.criteria(problem.scn), band)
+                out.update(terms=terms, objective=terms @ problem.weights)
+                return out
+
+            return jax.tree.map(gather, jax.vmap(one)(indices))
+
+        specs = (P(), P(), P(), P(), P(ax))
+    mesh = batch_shardings(devs)[0].mesh
+    # check_vma off: diffrax's internal while loops carry unvarying zeros
+    fn = jax.jit(jax.shard_map(local, mesh=mesh, in_specs=specs, out_specs=P(), check_vma=False))
+    _MESH_FNS[key] = fn
+    return fn
+
+
+def _devices(devs):
+    return list(jax.devices() if devs is None else devs)
+
+
+def _host(tree):
+    """``tree`` as numpy arrays: parameters that come out of another jitted function are
+    committed to its devices, and the shardings of the arguments are part of what a jitted
+    function is compiled for; on the host they are placed like every first call's."""
+    return jax.device_get(tree)
+
+
+def _grad_call(theta, problem: Problem, base_key, indices, scale, devices):
+    devs = _devices(devices)
+    idx, w, batch = _over_mesh(indices, devs, pad_with_first=True)
+    args = (
+        _host(theta),
+        problem,
+        base_key,
+        jnp.asarray(scale),
+        _global(idx, batch),
+        _global(w.astype(np.dtype(problem.weights.dtype)), batch),
+    )
+    return _mesh_fn("grad", devs), args
+
+
+def loss_and_grad(theta, problem: Problem, base_key, indices, scale, *, devices=None):
+    """``((mean J / scale, (J [B], terms [B, 8])), grad)`` of the batch ``indices``.
+
+    The batch is split over the mesh of ``devices`` (default ``jax.devices()``: every
+    device of every process of a multi-process job) and padded to a multiple of their count
+    with zero-weight copies of its first rollout; the loss and gradient are sums over the
+    mesh (``psum``), so they are the same, to rounding, for any device or process count.
+    """
+    fn, args = _grad_call(theta, problem, base_key, indices, scale, devices)
+    (val, (J, terms)), g = fn(*args)
+    b = np.asarray(indices).size
+    return (val, (J[:b], terms[:b])), g
+
+
+def lower_loss_and_grad(theta, problem: Problem, base_key, indices, scale, *, devices=None):
+    """``(lowered, args)``: :func:`loss_and_grad`'s jitted function lowered for these
+    arguments (``lowered.compile()(*args)`` runs it; its outputs keep the padding), for
+    memory and compile-time studies."""
+    fn, args = _grad_call(theta, problem, base_key, indices, scale, devices)
+    return fn.lower(*args), args
+
+
+def population_objective(thetas, problem: Problem, base_key, indices, *, devices=None):
+    """``[P, B]`` objectives of ``P`` stacked candidates on the same rollouts, the rollouts
+    split over the mesh of ``devices`` (as :func:`loss_and_grad`)."""
+    devs = _devices(devices)
+    idx, _, batch = _over_mesh(indices, devs, pad_with_first=False)
+    J = _mesh_fn("population", devs)(_host(thetas), problem, base_key, _global(idx, batch))
+    return J[:, : np.asarray(indices).size]
+
+
+def evaluate(problem: Problem, theta, seed: int, n: int, *, chunk: int = 256, devices=None) -> dict:
     """Forward evaluation of ``n`` rollouts of ``seed`` (numpy, per rollout).
 
-    ``objective`` [n], ``terms`` [n, 7] and the per-rollout metrics of a Monte Carlo sweep
+    ``objective`` [n], ``terms`` [n, 8] and the per-rollout metrics of a Monte Carlo sweep
     (``montecarlo.SCALAR_METRICS``, final state errors, ``finite``), so
     ``montecarlo.summarize(out, scn.criteria)`` gives the sweep's statistics; the reach
     band is ``criteria.reach_band`` or the noise floor of the problem's initial controller
     (``rvdjax.sim.criteria``), the same for every ``theta``. Chunks of ``chunk`` rollouts
-    (the last one padded: one compile).
+    (the last one padded: one compile), each split over the mesh of ``devices`` (as
+    :func:`loss_and_grad`).
     """
+    devs = _devices(devices)
     base_key = jax.random.key(seed)
     floor = None
     if problem.scn.criteria.reach_band == 0:  # of the initial controller: one band for all
         floor = noise_floor(sim=problem.sim, key=base_key)
     band = jnp.asarray(reach_band(problem.scn, floor)[0], problem.sim.dt.dtype)
     size = min(chunk, n)
+    fn = _mesh_fn("evaluate", devs)
     parts: dict[str, list] = {}
     for lo in range(0, n, size):
-        idx = jnp.arange(lo, lo + size, dtype=jnp.int32)
-        res = jax.device_get(_evaluate_chunk(theta, problem, base_key, idx, band))
+        idx, _, batch = _over_mesh(np.arange(lo, lo + size), devs, pad_with_first=False)
+        res = jax.device_get(fn(_host(theta), problem, base_key, band, _global(idx, batch)))
         for k, v in res.items():
             parts.setdefault(k, []).append(np.asarray(v)[: min(size, n - lo)])
     out = {k: np.concatenate(v) for k, v in parts.items()}

@@ -38,6 +38,12 @@ method, initial parameters; not e.g. ``tune.steps``, so a finished run can be ex
 rerun with the same arguments resumes and continues exactly as an uninterrupted run would
 (the draws depend on the step index only); a checkpoint of another run in ``out`` is an error.
 
+Devices and processes. Every batch (training, validation, test, a baseline's population) is
+split over the mesh of ``jax.devices()``: every CPU device of this process (``rvdjax tune``
+makes one per core), or every device of every process of a multi-process job
+(``rvdjax.sim.distributed``); the objective and its gradient are summed across the mesh, so
+all processes take the same step, and process 0 alone writes ``out``.
+
 Outputs (``out``): ``metrics.json`` (``validation_objective_initial`` / ``_final`` with their
 standard errors, the paired per-rollout improvement, the same on the test set
 ``tune.test_seed``, the objective's terms, budget, timings and the history), ``params.json``,
@@ -68,6 +74,7 @@ from rvdjax.io import checkpoint
 from rvdjax.io.atomic import atomic_write_json
 from rvdjax.plots.studies import learning_curve
 from rvdjax.sim import build
+from rvdjax.sim.distributed import barrier
 from rvdjax.studies.progress import log, progress_bar
 from rvdjax.studies.tune.loop import GradientRun, SearchRun, objective_stats
 from rvdjax.studies.tune.objective import (
@@ -136,6 +143,7 @@ _VALIDATION_KEYS = (
     "weight_force_chattering",
     "weight_torque_chattering",
     "weight_limit",
+    "weight_corridor",
     "force_limit",
     "torque_limit",
 )
@@ -263,6 +271,9 @@ def run(
         outdir.mkdir(parents=True, exist_ok=True)
     fp = _fingerprint(problem, scn, method, theta0)
     ckpt = None if outdir is None else outdir / "checkpoint.npz"
+    # multi-process: every process takes the same steps (the batch is split over the global
+    # mesh and summed), and process 0 alone writes
+    writer = ckpt is not None and jax.process_index() == 0
     t_start = time.perf_counter()
 
     if method == "gradient":
@@ -273,7 +284,9 @@ def run(
         state = SearchRun(problem, theta0, t, method)
     templates = state.templates()
     resumed = False
-    if ckpt is not None and ckpt.exists():
+    found = ckpt is not None and ckpt.exists()
+    barrier("rvdjax.tune.start")  # every process has decided before anything is written
+    if found:
         trees, meta = _load_checkpoint(ckpt, fp, templates)
         state.restore(trees, meta)
         resumed = True
@@ -281,7 +294,7 @@ def run(
     else:
         v0, _ = _validate(problem_val, theta0, t.validation_seed, t.validation_rollouts)
         state.start(v0)
-        if ckpt is not None:
+        if writer:
             _save_checkpoint(ckpt, fp, state.trees(), state.meta())
     desc = f"tune {what} ({method})"
     bar = progress_bar(
@@ -302,13 +315,11 @@ def run(
                     problem_val, state.current(), t.validation_seed, t.validation_rollouts
                 )
                 state.record_validation(v)
-            if ckpt is not None and (
-                state.done % state.checkpoint_every == 0 or last or state.stopped
-            ):
+            if writer and (state.done % state.checkpoint_every == 0 or last or state.stopped):
                 _save_checkpoint(ckpt, fp, state.trees(), state.meta())
     finally:
         bar.close()
-    if ckpt is not None:
+    if writer:
         _save_checkpoint(ckpt, fp, state.trees(), state.meta())
     wall = time.perf_counter() - t_start
     finished = state.done >= units or state.stopped
@@ -317,8 +328,9 @@ def run(
         scn, problem, problem_val, state, theta0, theta, method, units, finished, resumed, wall
     )
     params = controller_params(problem_val, theta)
-    if outdir is not None:
+    if writer:
         _write_outputs(outdir, scn, problem, theta, metrics, state.history, plot, params)
+    barrier("rvdjax.tune.done")
     return TuneResult(theta, params, metrics, state.history, problem, outdir)
 
 
