@@ -319,20 +319,34 @@ def test_gradients_through_the_smooth_saturations_match_finite_differences():
     assert scn.actuators.smooth and not scn.actuators.pwm
     assert tune.smooth_surrogate(scn) == scn and tune.smooth_surrogate(SCN) == SCN
     scn = scn.with_overrides(["sim.horizon=3", "sim.solver=euler", "tune.record_every=1"])
-    problem = tune.make_problem(scn, "gains", checkpoint=False)
+    problem = tune.make_problem(scn, "gains")
     theta = tune.initial_theta(problem)
-    (_, (_, terms)), g = tune.loss_and_grad(theta, problem, KEY, IDX, ONE)
+    (loss, _), g = tune.loss_and_grad(theta, problem, KEY, IDX, ONE)
     gf = np.asarray(ravel_pytree(g)[0])
     assert np.all(np.isfinite(gf)) and np.count_nonzero(gf) >= 12
-    sim = problem.sim
-    tr = jax.jit(jax.vmap(lambda i: tune.objective._rollout(problem, theta, KEY, i)[1]))(IDX)
-    # the wheels saturate: soft_clip at the controller's limit and again at the wheels'
-    # pins the torque at 0.174 N m, below the hard 0.2 N m
-    assert np.max(np.abs(np.asarray(tr.torque))) == pytest.approx(0.1743, abs=1e-3)
-    assert float(sim.actuators.torque_max) == 0.2
+    flat, unravel = ravel_pytree(theta)
+
+    @jax.jit
+    def forward(xs):  # [P, 16] -> batch objective [P] and peak torque [P], one compile
+        def one(x):
+            terms, tr = jax.vmap(lambda i: tune.objective._rollout(problem, unravel(x), KEY, i))(
+                IDX
+            )
+            return jnp.mean(terms @ problem.weights), jnp.max(jnp.abs(tr.torque))
+
+        return jax.vmap(one)(xs)
+
     rng = np.random.default_rng(5)
     dirs = [rng.standard_normal(gf.size) for _ in range(2)]
-    fd = _central(problem, theta, dirs, 1e-5)
+    h = 1e-5
+    xs = [flat] + [flat + s * h * jnp.asarray(v) for v in dirs for s in (1.0, -1.0)]
+    J, peak = (np.asarray(a) for a in forward(jnp.stack(xs)))
+    assert J[0] == pytest.approx(float(loss), rel=1e-9)  # two programs: rounding only
+    # the wheels saturate: soft_clip at the controller's limit and again at the wheels'
+    # pins the torque at 0.174 N m, below the hard 0.2 N m
+    assert peak[0] == pytest.approx(0.1743, abs=1e-3)
+    assert float(problem.sim.actuators.torque_max) == 0.2
+    fd = (J[1::2] - J[2::2]) / (2 * h)
     ad = np.array([gf @ v for v in dirs])
     np.testing.assert_allclose(ad, fd, rtol=1e-4)
 
