@@ -126,7 +126,8 @@ def test_gradient_is_exact_and_tuning_steps_are_finite_and_resumable(tmp_path):
     problem = tune.make_problem(SCN, "gains")
     assert problem.sim.checkpoint and problem.sim.save_every == 10
     theta0 = tune.initial_theta(problem)
-    f = lambda *x: jnp.asarray(x, jnp.float64)
+    # scalars as 0-d arrays, like the scenario's gains: the same shapes, the same compile
+    f = lambda *x: jnp.asarray(x if len(x) > 1 else x[0], jnp.float64)
     other = SMCGains(f(0.6), f(0.4), f(0.6), f(1.4), f(3, 4, 5, 6, 4, 3), f(4, 3, 5, 4, 3, 5))
     rng = np.random.default_rng(3)
     for theta, coordinates in ((theta0, True), (tune.gains_to_free(other), False)):
