@@ -22,6 +22,7 @@ import jaxlib
 import numpy as np
 
 from rvdjax.bench.workload import forward_fn, gradient_fns, simulation
+from rvdjax.sim.devices import padded_size
 
 __all__ = [
     "xla_memory",
@@ -30,7 +31,6 @@ __all__ = [
     "peak_rss_since_reset_mb",
     "peak_rss_mb",
     "timed",
-    "padded_batch",
     "batch_keys",
     "measure_forward",
     "measure_gradient",
@@ -124,10 +124,6 @@ def timed(fn, args, repeats: int, max_bytes: float | None = None) -> dict:
     return res
 
 
-def padded_batch(batch: int, n_devices: int) -> int:
-    return n_devices * math.ceil(batch / n_devices)
-
-
 def batch_keys(seed: int, n: int):
     return jax.random.split(jax.random.key(seed), n)
 
@@ -147,7 +143,7 @@ def measure_forward(
     if chunk is not None and math.ceil(batch / len(devices)) <= chunk:
         chunk = None  # one chunk per device: the plain vmap
     f, batch_sh, rep = forward_fn(devices, chunk)
-    padded = padded_batch(batch, len(devices))
+    padded = padded_size(batch, len(devices))
     keys = jax.device_put(batch_keys(seed, padded), batch_sh)
     sim = jax.device_put(sim, rep)
     r = timed(f, (sim, keys), repeats)
@@ -195,7 +191,7 @@ def measure_gradient(
     if chunk is not None and (len(devices) > 1 or batch <= chunk):
         chunk = None
     fwd, vg, batch_sh, rep = gradient_fns(devices, chunk)
-    padded = padded_batch(batch, len(devices))
+    padded = padded_size(batch, len(devices))
     keys = jax.device_put(batch_keys(seed, padded), batch_sh)
     sim = jax.device_put(sim, rep)
     gains = sim.params.gains

@@ -7,7 +7,7 @@ import json
 
 from rvdjax.bench.run import QUICK, STANDARD, format_text, run_bench
 from rvdjax.bench.workload import DEFAULT_CHUNK
-from rvdjax.cli.common import check_outfile, check_positive
+from rvdjax.cli.common import add_device_args, check_outfile, check_positive
 from rvdjax.config import PRESETS
 from rvdjax.io.atomic import atomic_write_json
 from rvdjax.sim.devices import configure_cpu_devices
@@ -104,12 +104,7 @@ def register(sub) -> argparse.ArgumentParser:
         default=[],
         help='override a scenario key of the workload (repeatable), e.g. --set sim.solver="tsit5"',
     )
-    p.add_argument(
-        "--cpu-devices",
-        type=int,
-        metavar="K",
-        help="shard over K CPU devices (default: one per core, when JAX has not started)",
-    )
+    add_device_args(p, processes=False)
     p.add_argument("--quiet", action="store_true", help="no progress messages on stderr")
     p.set_defaults(func=run)
     return p

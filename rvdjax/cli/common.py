@@ -209,9 +209,10 @@ def prepare_outdir(path: str) -> str:
     return path
 
 
-def add_device_args(parser: argparse.ArgumentParser) -> None:
-    """``--cpu-devices K`` and the multi-process options ``--coordinator HOST:PORT
-    --num-processes P --process-id I [--init-timeout S]`` (read by :func:`start_devices`)."""
+def add_device_args(parser: argparse.ArgumentParser, processes: bool = True) -> None:
+    """``--cpu-devices K`` and, with ``processes``, the multi-process options
+    ``--coordinator HOST:PORT --num-processes P --process-id I [--init-timeout S]`` (read by
+    :func:`start_devices`)."""
     parser.add_argument(
         "--cpu-devices",
         type=int,
@@ -220,6 +221,8 @@ def add_device_args(parser: argparse.ArgumentParser) -> None:
         help="expose K CPU devices to shard over (default: one per CPU core, when JAX has not "
         "started yet and XLA_FLAGS does not set it; no effect on accelerators)",
     )
+    if not processes:
+        return
     g = parser.add_argument_group(
         "multi-process (jax.distributed; docs/distributed.md)",
         "run the same command in P processes, one per host, with --out on a shared file "

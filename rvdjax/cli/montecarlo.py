@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import jax
+
 from rvdjax.cli.common import (
     CLIError,
     add_device_args,
@@ -104,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
         nets=nets,
         quiet=args.quiet,
     )
-    if not args.quiet:
+    if not args.quiet and jax.process_index() == 0:  # one summary per job
         print(one_line(res.summary))
         print(f"results: {Path(args.out) / 'summary.json'}")
     return 0

@@ -9,6 +9,7 @@ Monte Carlo sweeps and the benchmarks both use.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Sequence
 from typing import Any
@@ -20,7 +21,7 @@ from jax.sharding import PartitionSpec as P
 
 from rvdjax._errors import UserError
 
-__all__ = ["DeviceError", "configure_cpu_devices", "batch_shardings", "BATCH_AXIS"]
+__all__ = ["DeviceError", "configure_cpu_devices", "batch_shardings", "padded_size", "BATCH_AXIS"]
 
 #: Name of the mesh axis rollouts are split along.
 BATCH_AXIS = "batch"
@@ -55,6 +56,12 @@ def configure_cpu_devices(k: int | None = None) -> None:
             raise DeviceError(
                 f"--cpu-devices {k}: JAX already started with {have} CPU devices"
             ) from None
+
+
+def padded_size(n: int, n_devices: int) -> int:
+    """The smallest multiple of ``n_devices`` that holds ``n`` rows (a batch split evenly
+    over the batch axis; the extra rows are padding)."""
+    return n_devices * math.ceil(n / n_devices)
 
 
 def batch_shardings(devices: Sequence[Any]) -> tuple[NamedSharding, NamedSharding]:

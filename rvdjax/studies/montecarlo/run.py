@@ -50,6 +50,7 @@ from rvdjax.plots.approach import approach_3d
 from rvdjax.plots.studies import montecarlo_figures
 from rvdjax.sim import build
 from rvdjax.sim.criteria import noise_floor, reach_band
+from rvdjax.sim.devices import padded_size
 from rvdjax.sim.distributed import barrier
 from rvdjax.sim.report import criteria_note
 from rvdjax.sim.resources import RECORD_VALUES, check_fits, trajectory_bytes
@@ -227,8 +228,7 @@ def run_montecarlo(
     sim = build.simulation(scn, ctrl, params, warn=False)
     devices = list(jax.local_devices() if devices is None else devices)
     n_chunks = math.ceil(n / chunk_size)
-    ndev = len(devices)
-    padded = ndev * math.ceil(min(chunk_size, n) / ndev)  # rows of one jitted call
+    padded = padded_size(min(chunk_size, n), len(devices))  # rows of one jitted call
     _check_resources(scn, sim, n, n_chunks, chunk_size, padded)
     fp = store.fingerprint(ctrl, params)
     chash = store.sweep_hash(scn, seed, chunk_size, name, fp)

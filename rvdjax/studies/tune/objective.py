@@ -42,7 +42,7 @@ from rvdjax.control.networks import Networks
 from rvdjax.core.numerics import safe_norm, safe_sqrt
 from rvdjax.sim import build, closed_loop
 from rvdjax.sim.criteria import noise_floor, reach_band
-from rvdjax.sim.devices import BATCH_AXIS, batch_shardings
+from rvdjax.sim.devices import BATCH_AXIS, batch_shardings, padded_size
 from rvdjax.sim.metrics import Criteria
 from rvdjax.studies.dispersion import dispersed_rollout, make_draws
 from rvdjax.studies.montecarlo.rollout import rollout_metrics
@@ -235,7 +235,7 @@ def _over_mesh(indices, devs, pad_with_first: bool):
     else with the following indices."""
     idx = np.asarray(indices, np.int32).reshape(-1)
     b = idx.shape[0]
-    pad = (-b) % len(devs)
+    pad = padded_size(b, len(devs)) - b
     more = np.full(pad, idx[0]) if pad_with_first else idx[-1] + 1 + np.arange(pad)
     idx = np.concatenate([idx, more.astype(np.int32)])
     w = np.concatenate([np.full(b, 1.0 / b), np.zeros(pad)])
