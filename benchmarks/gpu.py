@@ -6,13 +6,15 @@ next one is predicted to overrun ``--budget-s`` (default 240 s, compile times in
 Results are rewritten after every measurement, so a run that is cut off still leaves its
 JSON and markdown behind.
 
-1. forward throughput, float32, batches 1024 ... 131072 (compile apart, median of
+1. forward throughput, float32, batches 1024 ... 65536 (compile apart, median of
    ``--repeats`` later calls);
-2. forward, float64, batch 16384;
-3. gradient (``value_and_grad`` of the tuning objective w.r.t. the SMC gains) against its
+2. the flight-like workload (preset ``realistic``, 900 s at 10 Hz: 9000 periods with
+   guidance, thruster pulses and wheels), float32, batches 4096 and 65536;
+3. forward, float64, batch 16384;
+4. gradient (``value_and_grad`` of the tuning objective w.r.t. the SMC gains) against its
    forward pass, float32, batch 1024 (and its XLA memory estimate);
-4. cost against horizon, float32, batch 16384, at half the horizon (linearity);
-5. the SciPy ``solve_ivp`` loop and the NumPy RK4 batch on the host CPU, for the ratios.
+5. cost against horizon, float32, batch 16384, at half the horizon (linearity);
+6. the SciPy ``solve_ivp`` loop and the NumPy RK4 batch on the host CPU, for the ratios.
 
 ``--tiny`` runs the same sequence with tiny sizes (works on a CPU-only machine: it is what
 proves the script before a GPU is lent)::
@@ -35,7 +37,9 @@ import reference
 
 FULL = {
     "horizon": 10.0,
-    "f32_batches": [1024, 16384, 131072],
+    "f32_batches": [1024, 16384, 65536],
+    "realistic_batches": [4096, 65536],
+    "realistic_horizon": 900.0,
     "f64_batches": [16384],
     "grad_batches": [1024],
     "horizon_batch": 16384,
@@ -46,6 +50,8 @@ FULL = {
 TINY = {
     "horizon": 0.1,
     "f32_batches": [2, 8],
+    "realistic_batches": [2],
+    "realistic_horizon": 1.0,
     "f64_batches": [4],
     "grad_batches": [2],
     "horizon_batch": 8,
@@ -62,23 +68,23 @@ class Budget:
         self.t0 = time.perf_counter()
         self.seconds = seconds
         self.compile_s = 0.0
-        self.step_s = {}  # dtype -> seconds per (rollout x step), from the last measurement
+        self.step_s = {}  # workload -> seconds per (rollout x step), from the last measurement
 
     def elapsed(self) -> float:
         return time.perf_counter() - self.t0
 
-    def predict(self, dtype: str, batch: int, n_steps: int, calls: int, factor=1.0) -> float:
-        per = self.step_s.get(dtype, self.step_s.get("float32"))
+    def predict(self, name: str, batch: int, n_steps: int, calls: int, factor=1.0) -> float:
+        per = self.step_s.get(name, self.step_s.get("float32"))
         run = 0.0 if per is None else per * batch * n_steps * calls * factor
         return self.compile_s * factor + run
 
     def fits(self, estimate: float) -> bool:
         return self.elapsed() + estimate <= self.seconds
 
-    def learn(self, r: dict) -> None:
+    def learn(self, name: str, r: dict) -> None:
         self.compile_s = max(self.compile_s, r.get("compile_s", 0.0))
         if r.get("median_s"):
-            self.step_s[r["dtype"]] = r["median_s"] / (r["padded_batch"] * r["n_steps"])
+            self.step_s[name] = r["median_s"] / (r["padded_batch"] * r["n_steps"])
 
 
 def markdown(data: dict) -> str:
@@ -89,8 +95,8 @@ def markdown(data: dict) -> str:
             env,
             [
                 f"devices: {env.get('devices')}",
-                f"workload: paper scenario, noise on, {data['horizon_s']:g} s at dt = "
-                f"{data['dt_s']:g} s",
+                f"workloads: paper scenario, noise on, {data['horizon_s']:g} s at dt = "
+                f"{data['dt_s']:g} s; flight-like (preset realistic) at its 10 Hz",
                 f"budget {data['budget_s']:g} s, used {data.get('elapsed_s', 0):.0f} s; "
                 f"skipped: {', '.join(data['skipped']) or 'nothing'}",
                 f"host load average {data['load_average_start']}",
@@ -101,6 +107,7 @@ def markdown(data: dict) -> str:
         common.table(
             data["forward"],
             [
+                ("workload", "preset", ""),
                 ("dtype", "dtype", ""),
                 ("batch", "batch", "d"),
                 ("horizon (s)", "horizon_s", "g"),
@@ -172,7 +179,9 @@ def plot(data: dict):
             (
                 r
                 for r in data["forward"]
-                if r["dtype"] == dtype and r["horizon_s"] == data["horizon_s"]
+                if r["dtype"] == dtype
+                and r["horizon_s"] == data["horizon_s"]
+                and r["preset"] == "paper"
             ),
             key=lambda r: r["batch"],
         )
@@ -243,22 +252,25 @@ def main(argv=None) -> int:
         data["elapsed_s"] = budget.elapsed()
         common.write(args.out, "gpu", data, markdown(data))
 
-    def forward(dtype, batch, horizon):
-        scn = bench.workload(dtype, horizon, args.dt)
+    def forward(dtype, batch, horizon, preset="paper"):
+        scn = bench.workload(dtype, horizon, args.dt if preset == "paper" else None, (), preset)
         n = build.horizon_steps(scn)
-        est = budget.predict(dtype, batch, n, 1 + args.repeats, 2.0 if dtype == "float64" else 1.0)
+        name = dtype if preset == "paper" else preset
+        what = f"forward {preset} {dtype} batch {batch} ({horizon:g} s)"
+        est = budget.predict(name, batch, n, 1 + args.repeats, 2.0 if dtype == "float64" else 1.0)
         if not budget.fits(est):
-            data["skipped"].append(f"forward {dtype} batch {batch} ({horizon:g} s)")
-            common.log(f"skip forward {dtype} {batch}: needs ~{est:.0f} s")
+            data["skipped"].append(what)
+            common.log(f"skip {what}: needs ~{est:.0f} s")
             return None
-        common.log(f"forward {dtype} batch {batch} horizon {horizon:g} s")
+        common.log(what)
         try:
             r = bench.measure_forward(scn, batch, devices, args.repeats)
         except Exception as exc:  # noqa: BLE001 - e.g. out of device memory: record, go on
-            data["skipped"].append(f"forward {dtype} batch {batch}: {type(exc).__name__}")
+            data["skipped"].append(f"{what}: {type(exc).__name__}")
             common.log(f"  failed: {exc}")
             return None
-        budget.learn(r)
+        r["preset"] = preset
+        budget.learn(name, r)
         data["forward"].append(r)
         common.log(f"  {r['rollouts_per_s']:.4g} rollouts/s, compile {r['compile_s']:.1f} s")
         save()
@@ -266,6 +278,8 @@ def main(argv=None) -> int:
 
     for b in cfg["f32_batches"]:
         forward("float32", b, cfg["horizon"])
+    for b in cfg["realistic_batches"]:
+        forward("float32", b, cfg["realistic_horizon"], "realistic")
     for b in cfg["f64_batches"]:
         forward("float64", b, cfg["horizon"])
     for b in cfg["grad_batches"]:
@@ -289,7 +303,9 @@ def main(argv=None) -> int:
         (
             r
             for r in data["forward"]
-            if r["dtype"] == "float32" and r["batch"] == cfg["horizon_batch"]
+            if r["dtype"] == "float32"
+            and r["batch"] == cfg["horizon_batch"]
+            and r["preset"] == "paper"
         ),
         None,
     )
@@ -313,7 +329,7 @@ def main(argv=None) -> int:
             "scipy": s,
             "numpy": nb,
         }
-        for r in data["forward"]:
+        for r in (r for r in data["forward"] if r["preset"] == "paper"):
             r["x_scipy"] = r["rollouts_per_s"] / s["rollouts_per_s"]
             r["x_numpy"] = r["rollouts_per_s"] / nb["rollouts_per_s"]
     else:

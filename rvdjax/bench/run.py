@@ -39,6 +39,7 @@ QUICK = {
     "grad_batch": 128,
     "scipy_rollouts": 1,
     "numpy_batch": 256,
+    "realistic_batch": 256,
     "repeats": 3,
 }
 
@@ -49,6 +50,7 @@ STANDARD = {
     "grad_batches": (64, 1024),
     "scipy_rollouts": 3,
     "numpy_batch": 1024,
+    "realistic_batch": 4096,
     "repeats": 3,
 }
 
@@ -81,6 +83,8 @@ def run_bench(
     repeats: int | None = None,
     scipy_rollouts: int | None = None,
     numpy_batch: int | None = None,
+    realistic_batch: int | None = None,
+    realistic_horizon: float | None = None,
     skip_grad: bool = False,
     chunk: int | None = DEFAULT_CHUNK,
     checkpoint: bool = True,
@@ -93,10 +97,14 @@ def run_bench(
     plant only (no actuators, guidance or sensor latency), so other presets skip them.
     ``checkpoint``: the gradient runs with ``Simulation.checkpoint`` (as ``rvdjax tune``
     does by default: memory bounded, and faster than storing every step on CPU).
+    ``realistic_batch``: also time the flight-like workload (preset ``realistic``, float32,
+    ``realistic_horizon``, default its 900 s at 10 Hz) at this batch beside the paper's
+    (0: skip; with ``preset_name = "realistic"`` the main forward is that workload already).
 
     Headline keys: ``rollouts_per_s`` (forward, largest batch of the first dtype),
     ``scipy_rollouts_per_s``, ``speedup`` (their ratio), ``numpy_rollouts_per_s``,
-    ``speedup_vs_numpy``, ``grad_over_forward``, ``batch``, ``dtype``, ``devices``.
+    ``speedup_vs_numpy``, ``grad_over_forward``, ``realistic_rollouts_per_s``, ``batch``,
+    ``dtype``, ``devices``.
     """
     spec = dict(QUICK) if quick else dict(STANDARD)
     dtypes = (dtype,) if dtype else ((spec["dtype"],) if quick else spec["dtypes"])
@@ -108,6 +116,7 @@ def run_bench(
     repeats = spec["repeats"] if repeats is None else repeats
     n_scipy = spec["scipy_rollouts"] if scipy_rollouts is None else scipy_rollouts
     n_numpy = spec["numpy_batch"] if numpy_batch is None else numpy_batch
+    n_real = spec["realistic_batch"] if realistic_batch is None else realistic_batch
     devices = jax.devices()
     t_start = time.perf_counter()
     load0 = load_average()
@@ -118,6 +127,11 @@ def run_bench(
         for b in batches:
             _log(quiet, f"forward {dt_name} batch {b} on {len(devices)} device(s)")
             forward.append(measure_forward(scn, b, devices, repeats, chunk=chunk))
+    realistic = None
+    if preset_name == "paper" and n_real > 0:
+        scn = workload("float32", realistic_horizon, None, (), "realistic")
+        _log(quiet, f"forward realistic float32 batch {n_real} on {len(devices)} device(s)")
+        realistic = measure_forward(scn, n_real, devices, repeats, chunk=chunk)
     grads = []
     if not skip_grad:
         for b in gbatches:
@@ -158,6 +172,8 @@ def run_bench(
     scipy_rps = scipy_res["rollouts_per_s"] if scipy_res else None
     numpy_rps = numpy_res["rollouts_per_s"] if numpy_res else None
     g_head = grads[0] if grads else None
+    if preset_name == "realistic":
+        realistic = head
     result = {
         "rollouts_per_s": rps,
         "steps_per_s": head["steps_per_s"],
@@ -165,6 +181,7 @@ def run_bench(
         "speedup": rps / scipy_rps if scipy_rps else None,
         "numpy_rollouts_per_s": numpy_rps,
         "speedup_vs_numpy": rps / numpy_rps if numpy_rps else None,
+        "realistic_rollouts_per_s": realistic["rollouts_per_s"] if realistic else None,
         "grad_over_forward": g_head.get("grad_over_forward") if g_head else None,
         "grad_batch": g_head["batch"] if g_head else None,
         "grad_memory_ratio": g_head.get("memory_ratio") if g_head else None,
@@ -183,6 +200,7 @@ def run_bench(
         "gradient": grads,
         "scipy": scipy_res,
         "numpy": numpy_res,
+        "realistic": realistic,
         "baselines_missing": why,
         "wall_time_s": time.perf_counter() - t_start,
         "load_average_start": load0,
@@ -223,6 +241,13 @@ def format_text(r: dict) -> str:
             f"{_fmt(_mib(gr.get('peak_bytes')), '.1f')} MiB vs "
             f"{_fmt(_mib(fw.get('peak_bytes')), '.1f')} MiB; compile "
             f"{_fmt(gr.get('compile_s'), '.1f')} s"
+        )
+    if r.get("realistic") and r["preset"] == "paper":
+        f = r["realistic"]
+        lines.append(
+            f"flight-like workload (preset realistic, {f['dtype']}, {f['horizon_s']:g} s, "
+            f"{f['n_steps']} steps) batch {f['batch']}: {f['rollouts_per_s']:.4g} rollouts/s "
+            f"({f['median_s']:.2f} s; compile {f['compile_s']:.1f} s)"
         )
     if r["scipy"]:
         s = r["scipy"]

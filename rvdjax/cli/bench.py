@@ -66,6 +66,13 @@ def register(sub) -> argparse.ArgumentParser:
             "scipy_rollouts",
         ),
         ("--numpy-batch", "numpy RK4 batch (rollouts; 0: skip; {})", "numpy_batch", "numpy_batch"),
+        (
+            "--realistic-batch",
+            "batch of the flight-like workload timed beside the paper's (preset realistic, "
+            "float32; 0: skip; {})",
+            "realistic_batch",
+            "realistic_batch",
+        ),
     )
     for opt, text, kq, ks in counts:
         p.add_argument(opt, type=int, metavar="N", help=text.format(sets(q[kq], s[ks])))
@@ -98,6 +105,12 @@ def register(sub) -> argparse.ArgumentParser:
         help="control period (s; default 0.01 for paper, 0.1 for realistic)",
     )
     p.add_argument(
+        "--realistic-horizon",
+        type=float,
+        metavar="S",
+        help="horizon of the flight-like workload (s; default 900)",
+    )
+    p.add_argument(
         "--set",
         metavar="SECTION.KEY=VALUE",
         action="append",
@@ -112,9 +125,10 @@ def register(sub) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``rvdjax bench``; returns the exit status."""
-    for name in ("batch", "grad_batch", "repeats", "horizon", "dt", "cpu_devices"):
+    for name in ("batch", "grad_batch", "repeats", "horizon", "dt", "realistic_horizon"):
         check_positive("--" + name.replace("_", "-"), getattr(args, name))
-    for name in ("scipy_rollouts", "numpy_batch", "chunk"):
+    check_positive("--cpu-devices", args.cpu_devices)
+    for name in ("scipy_rollouts", "numpy_batch", "realistic_batch", "chunk"):
         check_positive("--" + name.replace("_", "-"), getattr(args, name), allow_zero=True)
     if args.out:
         check_outfile(args.out)  # before minutes of benchmarking, not after
@@ -131,6 +145,8 @@ def run(args: argparse.Namespace) -> int:
         repeats=args.repeats,
         scipy_rollouts=args.scipy_rollouts,
         numpy_batch=args.numpy_batch,
+        realistic_batch=args.realistic_batch,
+        realistic_horizon=args.realistic_horizon,
         skip_grad=args.no_grad,
         chunk=args.chunk or None,
         quiet=args.quiet or args.json,

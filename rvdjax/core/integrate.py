@@ -126,6 +126,8 @@ def _erk_step(f, t0, t1, y0, tableau: diffrax.ButcherTableau):
     under ``vmap``, which dominated the closed loop's time on CPU).
     """
     h = t1 - t0
+    if _sequential(tableau):
+        return _sequential_erk_step(f, t0, h, y0, tableau)
     ks = [f(t0 + tableau.c1 * h, y0)]
     n = len(tableau.a_lower)
     for i, (c, a) in enumerate(zip(tableau.c, tableau.a_lower, strict=True)):
@@ -134,6 +136,39 @@ def _erk_step(f, t0, t1, y0, tableau: diffrax.ButcherTableau):
             return yi
         ks.append(f(t0 + float(c) * h, yi))
     return _combine(y0, h, tableau.b_sol, ks)
+
+
+def _sequential(tableau: diffrax.ButcherTableau) -> bool:
+    """Whether each stage uses only the previous one (RK4, Heun, midpoint, Ralston, ...)."""
+    return (
+        len(tableau.a_lower) > 0
+        and not tableau.ssal
+        and all(np.all(np.asarray(a)[:-1] == 0) for a in tableau.a_lower)
+    )
+
+
+def _sequential_erk_step(f, t0, h, y0, tableau: diffrax.ButcherTableau):
+    """:func:`_erk_step` for a tableau whose stage ``i`` reads stage ``i - 1`` only, as a
+    ``lax.scan`` over the stages: the vector field is traced and compiled once, not once
+    per stage (the same arithmetic: ``y_i = y0 + h (a_i k_{i-1})``, ``y1 = y0 + h sum_i
+    b_i k_i`` summed in stage order)."""
+    n = len(tableau.a_lower) + 1
+    dtype = jnp.result_type(h)
+    c = jnp.asarray([tableau.c1, *tableau.c], dtype)
+    a = jnp.asarray([0.0, *(float(np.asarray(r)[-1]) for r in tableau.a_lower)], dtype)
+    b = jnp.asarray(tableau.b_sol, dtype)
+
+    def stage(carry, x):
+        k_prev, acc = carry
+        ci, ai, bi = x
+        yi = jax.tree.map(lambda y, k: y + h * (ai * k), y0, k_prev)
+        k = f(t0 + ci * h, yi)
+        acc = jax.tree.map(lambda s, kk: s + bi * kk, acc, k)
+        return (k, acc), None
+
+    zero = jax.tree.map(jnp.zeros_like, y0)
+    (_, acc), _ = jax.lax.scan(stage, (zero, zero), (c, a, b), length=n)
+    return jax.tree.map(lambda y, s: y + h * s, y0, acc)
 
 
 def _order(solver) -> int:

@@ -20,6 +20,7 @@ from rvdjax.bench import baselines
 TINY = [
     "--batch", "2", "--grad-batch", "2", "--horizon", "0.05", "--repeats", "1",
     "--scipy-rollouts", "1", "--numpy-batch", "2", "--cpu-devices", "1",
+    "--realistic-batch", "2", "--realistic-horizon", "1",
     "--set", 'sim.solver="euler"',
 ]  # fmt: skip
 
@@ -38,7 +39,8 @@ def test_quick_bench_prints_one_json_object_with_the_keys():
     assert "Traceback" not in proc.stderr
     r = json.loads(proc.stdout)  # the whole of stdout is one object
     assert isinstance(r, dict)
-    for k in ("rollouts_per_s", "scipy_rollouts_per_s", "speedup", "grad_over_forward"):
+    keys = ("rollouts_per_s", "scipy_rollouts_per_s", "speedup", "grad_over_forward")
+    for k in (*keys, "realistic_rollouts_per_s"):
         assert isinstance(r[k], float) and np.isfinite(r[k]) and r[k] > 0, k
     assert r["batch"] == 2 and r["dtype"] == "float32" and r["devices"] == 1
     assert r["n_steps"] == 5 and r["quick"] is True
@@ -46,6 +48,9 @@ def test_quick_bench_prints_one_json_object_with_the_keys():
     f = r["forward"][0]
     assert f["finite"] and f["compile_s"] > 0 and f["median_s"] > 0
     assert r["rollouts_per_s"] == pytest.approx(2 / f["median_s"])
+    f = r["realistic"]  # the flight-like workload: 1 s at its 10 Hz
+    assert f["finite"] and f["batch"] == 2 and f["n_steps"] == 10 and f["dtype"] == "float32"
+    assert r["realistic_rollouts_per_s"] == pytest.approx(2 / f["median_s"])
     g = r["gradient"][0]
     assert g["grad_finite"] and g["objective_matches"] and g["grad_norm"] > 0
     assert g["gradient"]["peak_bytes"] > g["forward"]["peak_bytes"]
