@@ -586,8 +586,11 @@ def test_orthonormalize_and_make_solver():
                                   "dopri5", "dopri8"])  # fmt: skip
 def test_erk_step_is_diffrax_step(name):
     """itg._erk_step (the fused stage loop group_step uses for explicit RK solvers) gives
-    diffrax's own solver.step to rounding, on a nonlinear pytree ODE."""
+    diffrax's own solver.step to rounding, on a nonlinear pytree ODE. Both of its paths: the
+    scan over stages for tableaus whose stages read only the previous one, the unrolled
+    stages for the others."""
     solver = itg.make_solver(name)
+    assert itg._sequential(solver.tableau) == (name in ("heun", "midpoint", "ralston", "rk4"))
 
     def f(t, y, args):
         a, b = y
