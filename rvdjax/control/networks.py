@@ -1,10 +1,12 @@
 """Networks of the NN-tuned fixed-time SMC (paper Sec. 3.3) and their checkpoints.
 
-Three one-hidden-layer networks (sigmoid hidden layer, linear output; equations.md C11)
-written functionally on plain pytrees of arrays (``{"W1", "b1", "W2", "b2"[, "Ws"]}``), so they
-run inside ``jit``/``scan``/``vmap``/``grad`` with no framework overhead. All three see the same
-36 features, at network tick ``t`` (every ``nn.period_steps`` control periods; ``t - 1`` is the
-previous tick)::
+Three one-hidden-layer networks (sigmoid hidden layer, linear output; equations.md C11),
+each a flax ``linen`` module (:class:`MLP`) whose parameters are a plain pytree of arrays
+(``{"hidden": {"kernel", "bias"}, "output": {"kernel", "bias"}[, "skip": {"kernel"}]}``, the
+``"params"`` collection of ``MLP.init``), applied by the functional ``MLP.apply``: the
+closed loop stays a pure function of parameter pytrees inside ``jit``/``scan``/``vmap``/
+``grad``, with no module state to carry. All three see the same 36 features, at network
+tick ``t`` (every ``nn.period_steps`` control periods; ``t - 1`` is the previous tick)::
 
     x(t) = [n(rho(t)), n(rho(t-1)), n(s(t)), n(s(t-1)), n(phi_s(t)), n(phi_s(t-1))],
     n(v) = asinh(v / scale)     (per component; scales: [nn] rho_scale, s_scale, phi_scale)
@@ -53,9 +55,9 @@ from collections.abc import Mapping
 from typing import Any
 
 import equinox as eqx
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Real
 
 from rvdjax.control.smc import reaching_law, sig
@@ -74,6 +76,7 @@ __all__ = [
     "normalise",
     "denormalise",
     "features",
+    "MLP",
     "init_mlp",
     "mlp",
     "init_networks",
@@ -92,7 +95,8 @@ __all__ = [
 ]
 
 FORMAT = "rvdjax-nn"
-FORMAT_VERSION = 2
+#: 3: the flax parameter names (``gain/hidden/kernel``, ...); 2 had ``gain/W1``, ...
+FORMAT_VERSION = 3
 N_FEATURES = 36
 N_GAINS = 12
 
@@ -156,37 +160,42 @@ def features(
 # ----------------------------------------------------------------------------- networks
 
 
+class MLP(nn.Module):
+    """``x -> output(sigmoid(hidden(x))) (+ skip(x))``: one sigmoid hidden layer of width
+    ``hidden``, a linear output of ``out`` (``zero_output``: its kernel starts at 0, so the
+    network starts at its output bias, 0), and with ``skip`` a linear map of the inputs
+    added (no bias; starts at 0). Glorot-uniform kernels otherwise, zero biases."""
+
+    hidden: int
+    out: int
+    skip: bool = False
+    zero_output: bool = False
+    param_dtype: Any = jnp.float64
+
+    @nn.compact
+    def __call__(self, x: Float[Array, "... n_in"]) -> Float[Array, "... n_out"]:
+        glorot, zeros = nn.initializers.glorot_uniform(), nn.initializers.zeros
+        dense = lambda n, name, init, bias=True: nn.Dense(  # noqa: E731
+            n, use_bias=bias, kernel_init=init, param_dtype=self.param_dtype, name=name
+        )
+        h = nn.sigmoid(dense(self.hidden, "hidden", glorot)(x))
+        y = dense(self.out, "output", zeros if self.zero_output else glorot)(h)
+        if self.skip:
+            y = y + dense(self.out, "skip", zeros, bias=False)(x)
+        return y
+
+
 def init_mlp(key, n_in, n_hidden, n_out, dtype=jnp.float64, *, skip=False, zero_output=False):
-    """Parameters of ``x -> W2 sigmoid(W1 x + b1) + b2 (+ Ws x)`` (Glorot-uniform ``W1, W2``).
-
-    ``zero_output``: ``W2 = 0`` (the output starts at ``b2 = 0``); ``skip``: add ``Ws``
-    (zeros).
-    """
-    k1, k2 = jax.random.split(key)
-    lim1 = float(np.sqrt(6.0 / (n_in + n_hidden)))
-    lim2 = float(np.sqrt(6.0 / (n_hidden + n_out)))
-    p = {
-        "W1": jax.random.uniform(k1, (n_in, n_hidden), dtype, -lim1, lim1),
-        "b1": jnp.zeros(n_hidden, dtype),
-        "W2": (
-            jnp.zeros((n_hidden, n_out), dtype)
-            if zero_output
-            else jax.random.uniform(k2, (n_hidden, n_out), dtype, -lim2, lim2)
-        ),
-        "b2": jnp.zeros(n_out, dtype),
-    }
-    if skip:
-        p["Ws"] = jnp.zeros((n_in, n_out), dtype)
-    return p
+    """Parameters of an :class:`MLP` (the ``"params"`` collection of ``MLP.init``)."""
+    module = MLP(n_hidden, n_out, skip=skip, zero_output=zero_output, param_dtype=dtype)
+    return module.init(key, jnp.zeros((n_in,), dtype))["params"]
 
 
-def mlp(p: Mapping[str, Array], x: Float[Array, "... n_in"]) -> Float[Array, "... n_out"]:
-    """One sigmoid hidden layer, linear output (plus the linear skip ``Ws`` if present)."""
-    h = jax.nn.sigmoid(x @ p["W1"] + p["b1"])
-    y = h @ p["W2"] + p["b2"]
-    if "Ws" in p:
-        y = y + x @ p["Ws"]
-    return y
+def mlp(p: Mapping[str, Any], x: Float[Array, "... n_in"]) -> Float[Array, "... n_out"]:
+    """``MLP.apply`` of the parameters ``p`` (the module's widths read from their shapes)."""
+    kernel = p["output"]["kernel"]
+    module = MLP(p["hidden"]["kernel"].shape[1], kernel.shape[1], skip="skip" in p)
+    return module.apply({"params": p}, x)
 
 
 class Networks(eqx.Module):
@@ -199,7 +208,7 @@ class Networks(eqx.Module):
 
     @property
     def hidden(self) -> int:
-        return int(self.gain["W1"].shape[1])
+        return int(self.gain["hidden"]["kernel"].shape[1])
 
     def astype(self, dtype) -> Networks:
         return jax.tree.map(lambda a: jnp.asarray(a, dtype), self)
@@ -211,7 +220,8 @@ def init_networks(key, hidden: int, scales: Scales, dtype=jnp.float64) -> Networ
     kg, ke, kc = jax.random.split(key, 3)
     gain = init_mlp(kg, N_FEATURES, hidden, N_GAINS, dtype, zero_output=True)
     est = init_mlp(ke, N_FEATURES, hidden, 6, dtype, skip=True, zero_output=True)
-    est["Ws"] = est["Ws"].at[:6, :].set(jnp.eye(6, dtype=dtype))
+    eye = est["skip"]["kernel"].at[:6, :].set(jnp.eye(6, dtype=dtype))
+    est = {**est, "skip": {"kernel": eye}}
     critic = init_mlp(kc, N_FEATURES, hidden, 1, dtype, zero_output=True)
     return Networks(gain, est, critic, jax.tree.map(lambda a: jnp.asarray(a, dtype), scales))
 

@@ -3,7 +3,8 @@
 A checkpoint is an uncompressed ``.npz`` (``atomic.npz_bytes``: fixed zip timestamps, so
 equal trees give equal bytes) written atomically. It holds one array per leaf of the tree,
 named by the leaf's path (dictionary keys, attribute names and sequence indices joined by
-``/``, e.g. ``estimator/W2`` or ``opt_state/1/0/mu/k1``), and ``__header__``, a JSON object::
+``/``, e.g. ``estimator/output/kernel`` or ``opt_state/1/0/mu/k1``), and ``__header__``, a
+JSON object::
 
     {"format": FORMAT, "version": VERSION, "leaves": {name: [dtype, shape], ...}, "meta": {...}}
 

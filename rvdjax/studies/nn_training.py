@@ -394,8 +394,9 @@ def train(
     # 2. critic (rewards from the trained estimator), from the constant mean R / (1 - g)
     r = (c(cfg.r1), c(cfg.r2), c(cfg.discount))
     rew = _rewards(nets, smp, r[0], r[1])
-    crit0 = dict(nets.critic)
-    crit0["b2"] = jnp.full_like(crit0["b2"], jnp.mean(rew) / jnp.maximum(1.0 - r[2], 1e-3))
+    out = nets.critic["output"]
+    bias = jnp.full_like(out["bias"], jnp.mean(rew) / jnp.maximum(1.0 - r[2], 1e-3))
+    crit0 = {**nets.critic, "output": {**out, "bias": bias}}
     crit, h_crit = _fit(_critic_objective, crit0, (nets, smp["x"], rew, r[2]), steps, lr)
     nets = eqx.tree_at(lambda q: q.critic, nets, crit)
 

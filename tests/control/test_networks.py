@@ -105,7 +105,12 @@ def test_delta_phi_s_general_form():
 def _handwritten_dJdu(nets, u, rho, rho_p, s, s_p, phi_p, ks0, l1, l2, floor, cap):
     """Backprop by hand (numpy): the paper's chain dJ/dy * dy/dphi * dphi/dks * dks/du with
     the corrected sigmoid derivative Y_h (1 - Y_h) (equations.md C11)."""
-    e = {k: np.asarray(v) for k, v in nets.estimator.items()}
+    est = nets.estimator  # the flax parameters of the estimator's MLP
+    e = {
+        "W1": est["hidden"]["kernel"], "b1": est["hidden"]["bias"],
+        "W2": est["output"]["kernel"], "b2": est["output"]["bias"], "Ws": est["skip"]["kernel"],
+    }  # fmt: skip
+    e = {k: np.asarray(v) for k, v in e.items()}
     sc = {k: np.asarray(getattr(nets.scales, k)) for k in ("rho", "s", "phi")}
     z0 = np.log((1 - floor) / (cap - 1))
     sg = 1 / (1 + np.exp(-(z0 + u)))
@@ -195,9 +200,10 @@ def test_checkpoint_wrong_version_shape_or_file_is_a_clear_error(tmp_path):
     _rewrite(good, bad, header={"format": "other"})
     with pytest.raises(nn.CheckpointError, match="format 'other'"):
         nn.load(bad)
-    _rewrite(good, bad, arrays={"estimator/W2": np.zeros((4, 6))})
+    _rewrite(good, bad, arrays={"estimator/output/kernel": np.zeros((4, 6))})
     with pytest.raises(
-        nn.CheckpointError, match=r"estimator/W2 has shape \(4, 6\), expected \(5, 6\)"
+        nn.CheckpointError,
+        match=r"estimator/output/kernel has shape \(4, 6\), expected \(5, 6\)",
     ):
         nn.load(bad)
     np.savez(bad, a=np.zeros(3))

@@ -86,8 +86,9 @@ def test_vmapped_closed_loop_gains_in_band_and_grad_finite_matching_fd():
     # gradient: finite everywhere, reaches the networks, matches central differences
     assert np.isfinite(float(val))
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(g))
-    assert abs(float(g.alpha)) > 0 and float(jnp.max(jnp.abs(g.nets.gain["W2"]))) > 0
-    assert float(jnp.max(jnp.abs(g.nets.estimator["W1"]))) > 0  # through the online update
+    assert abs(float(g.alpha)) > 0
+    assert float(jnp.max(jnp.abs(g.nets.gain["output"]["kernel"]))) > 0
+    assert float(jnp.max(jnp.abs(g.nets.estimator["hidden"]["kernel"]))) > 0  # online update
     h = 1e-5
     fwd = lambda a: float(_VG(_with(sim, alpha=jnp.asarray(a)).params, sim)[0][0])
     fd = (fwd(2.0 + h) - fwd(2.0 - h)) / (2 * h)

@@ -90,8 +90,8 @@ def test_network_gradient_matches_central_differences():
     partials of each weight array."""
     scn = SCN.with_overrides(["nn.hidden=3"])
     nets = networks.init_networks(jax.random.key(0), 3, build.nn_scales(scn))
-    w2 = 0.1 * jax.random.normal(jax.random.key(1), nets.gain["W2"].shape)
-    nets = eqx.tree_at(lambda q: q.gain["W2"], nets, w2)  # a nonzero network output
+    w2 = 0.1 * jax.random.normal(jax.random.key(1), nets.gain["output"]["kernel"].shape)
+    nets = eqx.tree_at(lambda q: q.gain["output"]["kernel"], nets, w2)  # a nonzero output
     problem = tune.make_problem(scn, "network", nets)
     theta = tune.initial_theta(problem)
     (_, _), g = tune.loss_and_grad(theta, problem, KEY, IDX, ONE)
