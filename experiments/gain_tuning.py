@@ -7,7 +7,11 @@ the paper scenario's dispersions and noise), compare
 2. the paper's NN-tuned SMC (networks trained offline by ``rvdjax.studies.nn_training``),
 3. gradient-tuned static gains (``rvdjax.tune``, Adam through whole rollouts),
 4. the gradient-tuned gain network (starting from 2.),
-5. the gradient-free baseline (``tune.baseline``: CMA-ES or random search) on the static
+5. the gain network warm-started at 3.: fresh networks (zero output layer, persistence
+   estimator, so the online update is 0 too) around the tuned static gains, which it starts
+   from exactly, trained by gradient: what a state-dependent schedule adds to the best
+   constant gains (its paired change against 3. on the same test rollouts),
+6. the gradient-free baseline (``tune.baseline``: CMA-ES or random search) on the static
    gains, at the same training-rollout budget as 3.,
 
 on the tuning objective (full-rate quadrature, full horizon), its paired change against the
@@ -117,6 +121,15 @@ def _markdown(rows, n, scn) -> str:
             f"{_fmt(r['force_chattering']['p50'])} | {r.get('training_rollouts', 0)} | "
             f"{_fmt(r.get('tuning_wall_s'), 3)} |"
         )
+    for r in rows:
+        if "change_vs_tuned_gains" in r:
+            c = r["change_vs_tuned_gains"]
+            lines += [
+                "",
+                f"{r['method']}: paired change against the gradient-tuned gains "
+                f"{_fmt(c['mean'])} +- {_fmt(c.get('stderr'), 2)} (same test rollouts; "
+                "negative: the state-dependent schedule helps).",
+            ]
     return "\n".join(lines) + "\n"
 
 
@@ -220,7 +233,38 @@ def compare(scn: Scenario, out: Path, n: int, chunk: int, skip_network: bool, qu
             hlines["default gains"] = m["validation_objective_initial"]
         if what == "network":
             hlines["paper NN-SMC"] = m["validation_objective_initial"]
+        if method == "gradient" and what == "gains" and not skip_network:
+            rows.append(_warm_start(scn, r.theta, res, out, n, chunk, base, curves, quiet, log))
     return rows, curves, hlines
+
+
+def _warm_start(scn, theta_gains, res_gains, out, n, chunk, base, curves, quiet, log):
+    """Row 5 of the module doc: the gain network around the tuned static gains."""
+    from rvdjax import build, networks
+
+    label = "gain network warm-started at the tuned gains"
+    tuned = tune.tuned_scenario(scn, theta_gains)
+    key = jax.random.key(scn.tune.seed)
+    fresh = networks.init_networks(key, scn.nn.hidden, build.nn_scales(scn))
+    log(f"{label}: tuning into {out / 'network_warm'}")
+    t0 = time.perf_counter()
+    r = tune.run(tuned, what="network", nets=fresh, out=out / "network_warm", quiet=quiet)
+    wall = time.perf_counter() - t0
+    m = r.metrics
+    res = _evaluate(tuned, "network", fresh, r.theta, n, chunk)
+    curves[label] = r.history
+    d = np.asarray(res["objective"], np.float64) - np.asarray(res_gains["objective"], np.float64)
+    extra = {
+        "change_vs_tuned_gains": _stat_line(d),
+        "training_rollouts": m["training_rollouts"],
+        "tuning_wall_s": wall,
+        "validation_objective_initial": m["validation_objective_initial"],
+        "validation_objective_final": m["validation_objective_final"],
+        "done": m["done"],
+        "stopped_early": m["stopped_early"],
+        "resumed": m["resumed"],
+    }
+    return _row(label, res, base, scn.criteria, extra)
 
 
 def memory_profile(scn: Scenario, batch: int, horizons, run_default: bool, quiet: bool):

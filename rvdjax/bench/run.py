@@ -1,4 +1,4 @@
-"""The benchmark sets behind ``rvdjax bench``: the quick set (about a minute on 2 cores) and
+"""The benchmark sets behind ``rvdjax bench``: the quick set (about 2 minutes on 2 cores) and
 the standard one, each in one process, with the baselines of the same run
 (``rvdjax.bench.baselines``) and the ratios between them.
 
