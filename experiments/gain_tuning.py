@@ -9,8 +9,9 @@ the paper scenario's dispersions and noise), compare
 4. the gradient-tuned gain network (starting from 2.),
 5. the gain network warm-started at 3.: fresh networks (zero output layer, persistence
    estimator, so the online update is 0 too) around the tuned static gains, which it starts
-   from exactly, trained by gradient: what a state-dependent schedule adds to the best
-   constant gains (its paired change against 3. on the same test rollouts),
+   from exactly, trained by gradient; and, for the same total budget, the static gains of 3.
+   trained as many steps again (the network's output bias alone can move the gains as
+   constants): its paired change against those is what a state-dependent schedule adds,
 6. the gradient-free baseline (``tune.baseline``: CMA-ES or random search) on the static
    gains, at the same training-rollout budget as 3.,
 
@@ -126,9 +127,9 @@ def _markdown(rows, n, scn) -> str:
             c = r["change_vs_tuned_gains"]
             lines += [
                 "",
-                f"{r['method']}: paired change against the gradient-tuned gains "
-                f"{_fmt(c['mean'])} +- {_fmt(c.get('stderr'), 2)} (same test rollouts; "
-                "negative: the state-dependent schedule helps).",
+                f"{r['method']}: paired change against the gradient-tuned gains continued for "
+                f"the same budget {_fmt(c['mean'])} +- {_fmt(c.get('stderr'), 2)} (same test "
+                "rollouts; negative: the state-dependent schedule helps).",
             ]
     return "\n".join(lines) + "\n"
 
@@ -234,37 +235,46 @@ def compare(scn: Scenario, out: Path, n: int, chunk: int, skip_network: bool, qu
         if what == "network":
             hlines["paper NN-SMC"] = m["validation_objective_initial"]
         if method == "gradient" and what == "gains" and not skip_network:
-            rows.append(_warm_start(scn, r.theta, res, out, n, chunk, base, curves, quiet, log))
+            rows += _warm_start(scn, r.theta, m["training_rollouts"], out, n, chunk, base, curves,
+                                quiet, log)  # fmt: skip
     return rows, curves, hlines
 
 
-def _warm_start(scn, theta_gains, res_gains, out, n, chunk, base, curves, quiet, log):
-    """Row 5 of the module doc: the gain network around the tuned static gains."""
+def _warm_start(scn, theta_gains, spent, out, n, chunk, base, curves, quiet, log):
+    """Row 5 of the module doc: from the tuned static gains, as many steps again of the gain
+    network and of the static gains (the same total budget); the network's paired change
+    against the continued gains."""
     from rvdjax import build, networks
 
-    label = "gain network warm-started at the tuned gains"
     tuned = tune.tuned_scenario(scn, theta_gains)
     key = jax.random.key(scn.tune.seed)
     fresh = networks.init_networks(key, scn.nn.hidden, build.nn_scales(scn))
-    log(f"{label}: tuning into {out / 'network_warm'}")
-    t0 = time.perf_counter()
-    r = tune.run(tuned, what="network", nets=fresh, out=out / "network_warm", quiet=quiet)
-    wall = time.perf_counter() - t0
-    m = r.metrics
-    res = _evaluate(tuned, "network", fresh, r.theta, n, chunk)
-    curves[label] = r.history
-    d = np.asarray(res["objective"], np.float64) - np.asarray(res_gains["objective"], np.float64)
-    extra = {
-        "change_vs_tuned_gains": _stat_line(d),
-        "training_rollouts": m["training_rollouts"],
-        "tuning_wall_s": wall,
-        "validation_objective_initial": m["validation_objective_initial"],
-        "validation_objective_final": m["validation_objective_final"],
-        "done": m["done"],
-        "stopped_early": m["stopped_early"],
-        "resumed": m["resumed"],
-    }
-    return _row(label, res, base, scn.criteria, extra)
+    arms = (
+        ("gradient-tuned gains, continued (the same budget)", "gains", None, "gains_continued"),
+        ("gain network warm-started at the tuned gains", "network", fresh, "network_warm"),
+    )
+    rows, results = [], []
+    for label, what, nets, sub in arms:
+        log(f"{label}: tuning into {out / sub}")
+        t0 = time.perf_counter()
+        r = tune.run(tuned, what=what, nets=nets, out=out / sub, quiet=quiet)
+        wall = time.perf_counter() - t0
+        m = r.metrics
+        res = _evaluate(tuned, what, nets, r.theta, n, chunk)
+        results.append(np.asarray(res["objective"], np.float64))
+        curves[label] = r.history
+        extra = {
+            "training_rollouts": spent + m["training_rollouts"],
+            "tuning_wall_s": wall,
+            "validation_objective_initial": m["validation_objective_initial"],
+            "validation_objective_final": m["validation_objective_final"],
+            "done": m["done"],
+            "stopped_early": m["stopped_early"],
+            "resumed": m["resumed"],
+        }
+        rows.append(_row(label, res, base, scn.criteria, extra))
+    rows[-1]["change_vs_tuned_gains"] = _stat_line(results[1] - results[0])
+    return rows
 
 
 def memory_profile(scn: Scenario, batch: int, horizons, run_default: bool, quiet: bool):
