@@ -10,8 +10,9 @@ the paper scenario's dispersions and noise), compare
 5. the gain network warm-started at 3.: fresh networks (zero output layer, persistence
    estimator, so the online update is 0 too) around the tuned static gains, which it starts
    from exactly, trained by gradient; and, for the same total budget, the static gains of 3.
-   trained as many steps again (the network's output bias alone can move the gains as
-   constants): its paired change against those is what a state-dependent schedule adds,
+   trained as many steps again, at the learning rate of 3. and at a tenth of it (the
+   network's output bias alone can move the gains as constants): the network's paired change
+   against the better of those is what a state-dependent schedule adds,
 6. the gradient-free baseline (``tune.baseline``: CMA-ES or random search) on the static
    gains, at the same training-rollout budget as 3.,
 
@@ -29,6 +30,8 @@ horizons: do full-horizon gradients explode?), ``--skip-network``, ``--only-meas
 
     python experiments/gain_tuning.py --quick --out out/gain_tuning_quick
     python experiments/gain_tuning.py --out out/gain_tuning           # full (slow on a CPU)
+    python experiments/gain_tuning.py --preset realistic --quick --set tune.horizon=0 \
+        --out out/gain_tuning_realistic      # the flight-like preset, whole-approach training
 """
 
 from __future__ import annotations
@@ -46,7 +49,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from rvdjax import montecarlo, tune
-from rvdjax.config import Scenario
+from rvdjax.config import PRESETS, Scenario, preset
 from rvdjax.io import json_value
 
 
@@ -127,9 +130,9 @@ def _markdown(rows, n, scn) -> str:
             c = r["change_vs_tuned_gains"]
             lines += [
                 "",
-                f"{r['method']}: paired change against the gradient-tuned gains continued for "
-                f"the same budget {_fmt(c['mean'])} +- {_fmt(c.get('stderr'), 2)} (same test "
-                "rollouts; negative: the state-dependent schedule helps).",
+                f"{r['method']}: paired change against the better of the gradient-tuned gains "
+                f"continued for the same budget {_fmt(c['mean'])} +- {_fmt(c.get('stderr'), 2)} "
+                "(same test rollouts; negative: the state-dependent schedule helps).",
             ]
     return "\n".join(lines) + "\n"
 
@@ -244,25 +247,25 @@ def _warm_start(scn, theta_gains, spent, out, n, chunk, base, curves, quiet, log
     """Row 5 of the module doc: from the tuned static gains, as many steps again of the gain
     network and of the static gains (the same total budget); the network's paired change
     against the continued gains."""
-    from rvdjax import build, networks
-
     tuned = tune.tuned_scenario(scn, theta_gains)
-    key = jax.random.key(scn.tune.seed)
-    fresh = networks.init_networks(key, scn.nn.hidden, build.nn_scales(scn))
+    fresh = tune.load_or_train_networks(tuned, "fresh")  # = rvdjax tune --nets fresh
+    slow = tuned.with_overrides([f"tune.learning_rate={scn.tune.learning_rate / 10!r}"])
     arms = (
-        ("gradient-tuned gains, continued (the same budget)", "gains", None, "gains_continued"),
-        ("gain network warm-started at the tuned gains", "network", fresh, "network_warm"),
-    )
+        ("gradient-tuned gains, continued (same budget)", tuned, "gains", None, "gains_continued"),
+        ("the same at a tenth of the learning rate", slow, "gains", None, "gains_continued_lr10"),
+        ("gain network warm-started at the tuned gains", tuned, "network", fresh, "network_warm"),
+    )  # fmt: skip
     rows, results = [], []
-    for label, what, nets, sub in arms:
+    for label, arm, what, nets, sub in arms:
         log(f"{label}: tuning into {out / sub}")
         t0 = time.perf_counter()
-        r = tune.run(tuned, what=what, nets=nets, out=out / sub, quiet=quiet)
+        r = tune.run(arm, what=what, nets=nets, out=out / sub, quiet=quiet)
         wall = time.perf_counter() - t0
         m = r.metrics
         res = _evaluate(tuned, what, nets, r.theta, n, chunk)
         results.append(np.asarray(res["objective"], np.float64))
-        curves[label] = r.history
+        val = [{**v, "rollouts": v["rollouts"] + spent} for v in r.history["validation"]]
+        curves[label] = {"validation": val}  # on the same axis as the run it continues
         extra = {
             "training_rollouts": spent + m["training_rollouts"],
             "tuning_wall_s": wall,
@@ -273,7 +276,8 @@ def _warm_start(scn, theta_gains, spent, out, n, chunk, base, curves, quiet, log
             "resumed": m["resumed"],
         }
         rows.append(_row(label, res, base, scn.criteria, extra))
-    rows[-1]["change_vs_tuned_gains"] = _stat_line(results[1] - results[0])
+    best = min(results[:-1], key=np.mean)  # the better constant-gain continuation
+    rows[-1]["change_vs_tuned_gains"] = _stat_line(results[-1] - best)
     return rows
 
 
@@ -361,7 +365,8 @@ def gradient_horizons(scn: Scenario, horizons, n: int, quiet: bool, what="gains"
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--config", metavar="FILE")
+    p.add_argument("--preset", choices=list(PRESETS), default="paper")
+    p.add_argument("--config", metavar="FILE", help="a scenario file (its missing keys: --preset)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     p.add_argument("--quick", action="store_true")
     p.add_argument("--n", type=int, default=None, help="held-out rollouts (1000; quick 64)")
@@ -380,7 +385,8 @@ def main(argv=None) -> int:
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--out", default="out/gain_tuning")
     args = p.parse_args(argv)
-    scn = Scenario.load(args.config) if args.config else Scenario.paper()
+    base = preset(args.preset)
+    scn = Scenario.load(args.config, base) if args.config else base
     overrides = (tune.quick_overrides(scn) if args.quick else []) + args.set
     if overrides:
         scn = scn.with_overrides(overrides)
@@ -388,6 +394,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results = {
+        "preset": args.preset,
         "scenario_overrides": overrides,
         "n_test": n,
         "quick": args.quick,

@@ -62,8 +62,10 @@ def register(sub) -> argparse.ArgumentParser:
     p.add_argument(
         "--nets",
         metavar="FILE",
-        help="initial networks for --what network (an rvdjax.control.networks checkpoint; "
-        "default: offline training by rvdjax.studies.nn_training with the [nn] settings)",
+        help="initial networks for --what network: an rvdjax.control.networks checkpoint, or "
+        "'fresh' (untrained: the NN-SMC starts exactly at the scenario's gains, e.g. those of "
+        "a tuned.toml; the warm start); default: offline training by "
+        "rvdjax.studies.nn_training with the [nn] settings",
     )
     p.add_argument(
         "--max-steps",

@@ -291,6 +291,28 @@ def test_reparameterisation_keeps_constraints(dtype):
         np.testing.assert_allclose(again[k], theta[k], rtol=1e-10, atol=1e-12)
 
 
+def test_fresh_networks_start_exactly_at_the_scenario_gains():
+    """``--nets fresh`` (the warm start): the gain network's offsets are 0 for any input and
+    the estimator is the persistence model, so its gradient w.r.t. the offsets (the online
+    update) is 0 too: the NN-SMC starts at the scenario's (e.g. the tuned) gains."""
+    tuned = SCN.with_overrides(["controller.ks1=[3, 4, 5, 6, 4, 3]"])
+    nets = tune.load_or_train_networks(tuned, "fresh")
+    x = jax.random.normal(jax.random.key(3), (5, networks.N_FEATURES))
+    np.testing.assert_array_equal(networks.gain_offset(nets, x), 0.0)
+    y = networks.normalise(jnp.full((5, 6), 0.3), nets.scales.rho)  # the features of rho(t)
+    xf = x.at[:, :6].set(y)
+    np.testing.assert_allclose(networks.estimate(nets, xf), y, rtol=0, atol=1e-15)
+    g = build.smc_params(tuned, jnp.float64).gains
+    du = jax.grad(
+        lambda u: networks.predicted_cost(
+            nets, u, *(jnp.full(6, v) for v in (0.2, 0.1, 0.5, 0.4, 0.3)),
+            g.ks1, g.ks2, g.l1, g.l2, 0.5, 2.0,
+        )
+    )(jnp.zeros(12))  # fmt: skip
+    np.testing.assert_array_equal(du, 0.0)
+    np.testing.assert_array_equal(networks.band_gains(jnp.zeros(6), g.ks1, 0.5, 2.0), g.ks1)
+
+
 def test_auto_record_every_and_config_validation():
     assert tune.auto_record_every(2000) == 40
     assert tune.auto_record_every(100) == 10

@@ -440,11 +440,16 @@ def _write_outputs(out: Path, scn, problem, theta, metrics, history, plot, param
 
 
 def load_or_train_networks(scn: Scenario, path: str | None, quiet: bool = False) -> Networks:
-    """The NN-tuned SMC's networks: from a checkpoint (``rvdjax.control.networks.load``), or
-    trained offline (``rvdjax.studies.nn_training.train``)."""
+    """The NN-tuned SMC's networks: from a checkpoint (``rvdjax.control.networks.load``),
+    ``path = "fresh"``: untrained (``networks.init_networks``: zero output layer, persistence
+    estimator, so the NN-SMC is exactly the scenario's SMC: the warm start around a
+    ``tuned.toml``'s gains), or trained offline (``rvdjax.studies.nn_training.train``)."""
     from rvdjax.studies import nn_training
 
     dtype = build.resolve_dtype(scn.sim.dtype)
+    if path == "fresh":
+        key = jax.random.key(scn.tune.seed)
+        return networks.init_networks(key, scn.nn.hidden, build.nn_scales(scn, dtype), dtype)
     if path is not None:
         try:
             nets, _ = networks.load(path, hidden=scn.nn.hidden, dtype=dtype)
