@@ -155,7 +155,8 @@ def collect(scn: Scenario, n_per_scenario: int, key, *, scenarios=("A", "B")) ->
     cfg = scn.nn
     P = cfg.period_steps
     dtype = build.resolve_dtype(scn.sim.dtype)
-    sim = build.simulation(scn, warn=False)
+    # every period recorded (the ticks and the periods between them), whatever sim.save_every
+    sim = build.simulation(scn.replace(sim={"save_every": 1}), warn=False)
     if sim.n_steps // P < 4:
         raise ValueError(
             f"sim.horizon / sim.dt = {sim.n_steps} control periods give "

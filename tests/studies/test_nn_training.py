@@ -22,6 +22,11 @@ def test_dataset_reconstruction_and_offline_training_lowers_heldout_loss():
     ds = nn_training.collect(scn, 8, jax.random.key(11))  # same batch shape as train's: one compile
     assert ds.rho.shape == (16, 40, 6) and ds.accel.shape == (16, 40, 10, 6)
     assert list(ds.scenario) == [0] * 8 + [1] * 8
+    # the dataset records every period whatever sim.save_every (the realistic preset's is 10;
+    # it used to fail to reshape): the same program, the same arrays
+    ds5 = nn_training.collect(scn.with_overrides(["sim.save_every=5"]), 8, jax.random.key(11))
+    for name in ("rho", "rho_true", "sigma", "s", "accel", "ks1", "ks2"):
+        np.testing.assert_array_equal(getattr(ds5, name), getattr(ds, name), err_msg=name)
     # the reconstructed measured rho gives back the controller's own s (twist noise off)
     gains = smc.SMCGains(*(jnp.asarray(v) for v in (0.5, 0.5, 0.5, 1.5)), None, None)
     s = smc.sliding_surface(jnp.asarray(ds.rho), jnp.asarray(ds.sigma), gains)
