@@ -232,6 +232,14 @@ class TuneConfig(Section):
         "Adam learning rate of the gain network's weights (what = network)",
         range=POSITIVE,
     )
+    lr_schedule: str = field(
+        "constant",
+        "str",
+        "",
+        "learning-rate schedule of the gradient steps: constant, or cosine (decays the rate "
+        "to 0 over tune.steps, optax.cosine_decay_schedule)",
+        choices=("constant", "cosine"),
+    )
     clip_norm: float = field(
         1.0,
         "float",

@@ -291,6 +291,26 @@ def test_reparameterisation_keeps_constraints(dtype):
         np.testing.assert_allclose(again[k], theta[k], rtol=1e-10, atol=1e-12)
 
 
+def test_cosine_schedule_scales_the_adam_steps_by_the_closed_form():
+    """``tune.lr_schedule = "cosine"``: with a constant gradient Adam's step is the rate
+    itself, so step k is ``lr (1 + cos(pi k / N)) / 2`` (constant: ``lr``)."""
+    from rvdjax.studies.tune import loop
+
+    lr, n = 0.05, 8
+    for schedule in ("constant", "cosine"):
+        opt, update = loop._update_fn(1.0, lr, schedule, n)
+        theta = {"k1": jnp.asarray(0.0)}
+        state = opt.init(theta)
+        steps = []
+        for _ in range(n):
+            new, state = update({"k1": jnp.asarray(0.5)}, state, theta)
+            steps.append(float(theta["k1"] - new["k1"]))
+            theta = new
+        k = np.arange(n)
+        want = lr * (0.5 * (1 + np.cos(np.pi * k / n)) if schedule == "cosine" else np.ones(n))
+        np.testing.assert_allclose(steps, want, rtol=1e-6)
+
+
 def test_fresh_networks_start_exactly_at_the_scenario_gains():
     """``--nets fresh`` (the warm start): the gain network's offsets are 0 for any input and
     the estimator is the persistence model, so its gradient w.r.t. the offsets (the online

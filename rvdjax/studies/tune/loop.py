@@ -149,17 +149,22 @@ class _Common:
         self.initial_validation = np.asarray([np.inf if x is None else x for x in iv])
 
 
-def _make_optimizer(clip_norm: float, learning_rate: float):
-    return optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(learning_rate))
+def _make_optimizer(clip_norm: float, learning_rate: float, schedule: str, steps: int):
+    """Adam on the clipped gradient; ``schedule = "cosine"``: the rate decays to 0 over
+    ``steps`` (``tune.lr_schedule``)."""
+    lr = learning_rate
+    if schedule == "cosine":
+        lr = optax.cosine_decay_schedule(learning_rate, decay_steps=max(steps, 1))
+    return optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(lr))
 
 
 _UPDATES: dict = {}
 
 
-def _update_fn(clip_norm: float, learning_rate: float):
-    key = (clip_norm, learning_rate)
+def _update_fn(clip_norm: float, learning_rate: float, schedule: str, steps: int):
+    key = (clip_norm, learning_rate, schedule, steps)
     if key not in _UPDATES:
-        opt = _make_optimizer(clip_norm, learning_rate)
+        opt = _make_optimizer(clip_norm, learning_rate, schedule, steps)
 
         @jax.jit
         def update(g, opt_state, theta):
@@ -174,7 +179,7 @@ class GradientRun(_Common):
     def __init__(self, problem, theta0, t):
         super().__init__(problem, theta0, t)
         lr = t.learning_rate if problem.what == "gains" else t.network_learning_rate
-        self.opt, self.update = _update_fn(t.clip_norm, lr)
+        self.opt, self.update = _update_fn(t.clip_norm, lr, t.lr_schedule, t.steps)
         self.opt_state = self.opt.init(theta0)
         self.key = jax.random.key(t.seed)
 
