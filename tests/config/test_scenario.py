@@ -222,6 +222,7 @@ EXPECTED_DEFAULTS = {
         batch=32,
         learning_rate=0.05,
         network_learning_rate=0.005,
+        lr_schedule="constant",
         clip_norm=1.0,
         horizon=0.0,
         record_every=1,
