@@ -230,6 +230,10 @@ def test_early_stopping(tmp_path):
     assert "no improvement" in res.metrics["stop_reason"]
     # nothing improved by 90 %: the initial parameters are returned (or a better validated one)
     assert res.metrics["validation_objective_final"] <= res.metrics["validation_objective_initial"]
+    # the same rule firing at the last validation is not an early stop (one generation of 2)
+    last = tune.run(scn.with_overrides(["tune.steps=2"]), method="random", out=None,
+                    progress=False, quiet=True).metrics  # fmt: skip
+    assert last["done"] == 1 and last["finished"] and not last["stopped_early"]
 
 
 def test_cli_tune_writes_results_and_resumes(tmp_path, capsys):

@@ -389,7 +389,7 @@ def _final_metrics(
         "unit": state.unit,
         "done": state.done,
         "finished": finished,
-        "stopped_early": state.stopped,
+        "stopped_early": state.stopped and state.done < units,  # the rule may fire at the end
         "stop_reason": state.stop_reason,
         "resumed": resumed,
         "best_validation_step": None if best_rec is None else best_rec["step"],
