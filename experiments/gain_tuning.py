@@ -212,26 +212,7 @@ def compare(scn: Scenario, out: Path, n: int, chunk: int, skip_network: bool, qu
         wall = time.perf_counter() - t0
         m = r.metrics
         res = _evaluate(scn, what, nets if what == "network" else None, r.theta, n, chunk)
-        rows.append(
-            _row(
-                label,
-                res,
-                base,
-                disp,
-                {
-                    "training_rollouts": m["training_rollouts"],
-                    "tuning_wall_s": wall,
-                    "validation_objective_initial": m["validation_objective_initial"],
-                    "validation_objective_final": m["validation_objective_final"],
-                    "done": m["done"],
-                    "units": m["units"],
-                    "unit": m["unit"],
-                    "stopped_early": m["stopped_early"],
-                    "resumed": m["resumed"],
-                    "gains_final": m.get("gains_final"),
-                },
-            )
-        )
+        rows.append(_row(label, res, base, disp, _tuning_extra(m, wall)))
         curves[label] = r.history
         if "default gains" not in hlines and what == "gains":
             hlines["default gains"] = m["validation_objective_initial"]
@@ -241,6 +222,18 @@ def compare(scn: Scenario, out: Path, n: int, chunk: int, skip_network: bool, qu
             rows += _warm_start(scn, r.theta, m["training_rollouts"], out, n, chunk, base, curves,
                                 quiet, log)  # fmt: skip
     return rows, curves, hlines
+
+
+def _tuning_extra(m: dict, wall: float, spent: int = 0) -> dict:
+    """A tuning run's columns of the table from its metrics ``m`` (``spent``: the training
+    rollouts of the run it continues)."""
+    keys = ("validation_objective_initial", "validation_objective_final", "done", "units")
+    return {
+        "training_rollouts": spent + m["training_rollouts"],
+        "tuning_wall_s": wall,
+        **{k: m[k] for k in (*keys, "unit", "stopped_early", "resumed")},
+        "gains_final": m.get("gains_final"),
+    }
 
 
 def _warm_start(scn, theta_gains, spent, out, n, chunk, base, curves, quiet, log):
@@ -266,16 +259,7 @@ def _warm_start(scn, theta_gains, spent, out, n, chunk, base, curves, quiet, log
         results.append(np.asarray(res["objective"], np.float64))
         val = [{**v, "rollouts": v["rollouts"] + spent} for v in r.history["validation"]]
         curves[label] = {"validation": val}  # on the same axis as the run it continues
-        extra = {
-            "training_rollouts": spent + m["training_rollouts"],
-            "tuning_wall_s": wall,
-            "validation_objective_initial": m["validation_objective_initial"],
-            "validation_objective_final": m["validation_objective_final"],
-            "done": m["done"],
-            "stopped_early": m["stopped_early"],
-            "resumed": m["resumed"],
-        }
-        rows.append(_row(label, res, base, scn.criteria, extra))
+        rows.append(_row(label, res, base, scn.criteria, _tuning_extra(m, wall, spent)))
     best = min(results[:-1], key=np.mean)  # the better constant-gain continuation
     rows[-1]["change_vs_tuned_gains"] = _stat_line(results[-1] - best)
     return rows
