@@ -4,9 +4,11 @@ On one held-out Monte Carlo set (``tune.test_seed``, ``--n`` rollouts, >= 1000 i
 the paper scenario's dispersions and noise), compare
 
 1. the default gains (``[controller]``),
-2. the paper's NN-tuned SMC (networks trained offline by ``rvdjax.studies.nn_training``),
+2. the paper's NN-tuned SMC (networks trained offline by ``rvdjax.studies.nn_training``;
+   not on a guided scenario such as ``--preset realistic``: that training learns errors
+   against the fixed docked configuration),
 3. gradient-tuned static gains (``rvdjax.tune``, Adam through whole rollouts),
-4. the gradient-tuned gain network (starting from 2.),
+4. the gradient-tuned gain network (starting from 2.; not on a guided scenario),
 5. the gain network warm-started at 3.: fresh networks (zero output layer, persistence
    estimator, so the online update is 0 too) around the tuned static gains, which it starts
    from exactly, trained by gradient; and, for the same total budget, the static gains of 3.
@@ -22,7 +24,11 @@ chattering. Writes ``table.md``, ``results.json`` and ``objective_vs_rollouts.pn
 validation objective of each tuning run against the training rollouts it spent) into
 ``--out``; every tuning run keeps its own resumable directory there, so a rerun continues.
 
-Options: ``--quick`` (``rvdjax.tune.quick_overrides`` and 64 test rollouts), ``--memory``
+Options: ``--quick`` (``rvdjax.tune.quick_overrides`` and 64 test rollouts), ``--variance N``
+(the gradient estimator's variance per rollout, plain / antithetic / control variate, from
+``N`` rollouts and their mirrors), ``--variance-arms SEEDS`` (the gains tuned at one budget
+with each variance reduction from SEEDS training seeds, on the held-out set),
+``--warm-seeds SEEDS`` (the warm start repeated with SEEDS training seeds), ``--memory``
 (XLA's peak-memory estimate of one gradient step of ``--memory-batch`` rollouts at several
 horizons, with and without checkpointing, and one measured run at the default horizon),
 ``--gradient-horizons`` (norm and spread of the per-rollout gradient at several training
@@ -176,7 +182,12 @@ def compare(scn: Scenario, out: Path, n: int, chunk: int, skip_network: bool, qu
     rows.append(_row("default gains", base, base, disp, {"training_rollouts": 0}))
 
     nets = None
-    if not skip_network:
+    # the paper's NN-SMC is trained offline against the fixed D (rvdjax.studies.nn_training):
+    # on a guided scenario only the warm-started network (from the tuned gains) runs
+    paper_nn = not skip_network and not scn.guidance.enabled
+    if not skip_network and not paper_nn:
+        log("guided scenario: no offline-trained (paper) NN-SMC arms; the warm start only")
+    if paper_nn:
         from rvdjax import networks, nn_training
 
         path = out / "nn_paper" / "networks.npz"
@@ -202,7 +213,7 @@ def compare(scn: Scenario, out: Path, n: int, chunk: int, skip_network: bool, qu
         )
 
     runs = [("gradient-tuned gains", "gains", "gradient", "gains_gradient")]
-    if not skip_network:
+    if paper_nn:
         runs.append(("gradient-tuned gain network", "network", "gradient", "network_gradient"))
     runs.append((f"{t.baseline} (gradient-free) gains", "gains", t.baseline, f"gains_{t.baseline}"))
     for label, what, method, sub in runs:
@@ -263,6 +274,37 @@ def _warm_start(scn, theta_gains, spent, out, n, chunk, base, curves, quiet, log
     best = min(results[:-1], key=np.mean)  # the better constant-gain continuation
     rows[-1]["change_vs_tuned_gains"] = _stat_line(results[-1] - best)
     return rows
+
+
+def warm_start_seeds(scn: Scenario, out: Path, n: int, chunk: int, seeds: int, quiet: bool):
+    """The warm start (row 5) repeated with ``seeds`` training seeds of its three arms
+    (``tune.seed = 1 ...``; 1 is the comparison's), all from the same gradient-tuned gains
+    (the comparison's run, resumed or made in ``out / "gains_gradient"``): per seed the
+    network's paired change against the better continuation, then mean +- standard error
+    across seeds (the spread of one optimisation path, which a test set's s.e. leaves out)."""
+
+    def log(msg):
+        if not quiet:
+            print(f"gain_tuning: {msg}", file=sys.stderr, flush=True)
+
+    r = tune.run(scn, what="gains", out=out / "gains_gradient", quiet=quiet)
+    spent = r.metrics["training_rollouts"]
+    base = _evaluate(scn, "gains", None, tune.initial_theta(tune.make_problem(scn, "gains")), n,
+                     chunk)  # fmt: skip
+    per_seed = []
+    for seed in range(1, seeds + 1):
+        s = scn.with_overrides([f"tune.seed={seed}"])
+        sub = out if seed == 1 else out / f"warm_seed{seed}"
+        rows = _warm_start(s, r.theta, spent, sub, n, chunk, base, {}, quiet, log)
+        per_seed.append(
+            {
+                "seed": seed,
+                "objectives": {x["method"]: x["objective"]["mean"] for x in rows},
+                "network_change_vs_better_continuation": rows[-1]["change_vs_tuned_gains"],
+            }
+        )
+    changes = np.asarray([x["network_change_vs_better_continuation"]["mean"] for x in per_seed])
+    return {"per_seed": per_seed, "network_change_across_seeds": _stat_line(changes)}
 
 
 def memory_profile(scn: Scenario, batch: int, horizons, run_default: bool, quiet: bool):
@@ -347,6 +389,203 @@ def gradient_horizons(scn: Scenario, horizons, n: int, quiet: bool, what="gains"
     return out
 
 
+def _draw_matrix(scn: Scenario, seed: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(Z [n, d], mean [d])``: the scalar dispersion draws of rollouts ``0 .. n-1`` (pose,
+    twist, mass, inertia, disturbance scale and phase; constant columns dropped) and their
+    known means, the regressors of a linear control variate."""
+    draws = montecarlo.make_draws(scn)
+    dr = jax.vmap(lambda i: draws(montecarlo.rollout_key(seed, i)))(jnp.arange(n))
+    d, mm = scn.dispersion, scn.mismatch
+    mid = lambda lo, hi: 0.5 * (lo + hi)
+    cols = [
+        (np.asarray(dr["pose_xi"]), np.zeros(6)),
+        (np.asarray(dr["twist"]), np.zeros(6)),
+        (np.asarray(dr["mass_factor"])[:, None], [mm.mass_factor]),
+        (np.asarray(dr["inertia_factor"])[:, None], [mm.inertia_factor]),
+        (np.asarray(dr["disturbance_scale"])[:, None], [mid(*d.disturbance_scale)]),
+        (np.asarray(dr["disturbance_phase"])[:, None], [mid(*d.disturbance_phase)]),
+    ]
+    Z = np.concatenate([c for c, _ in cols], axis=1)
+    mu = np.concatenate([np.asarray(m, float) for _, m in cols])
+    keep = Z.std(0) > 0
+    return Z[:, keep], mu[keep]
+
+
+def gradient_variance(scn: Scenario, n: int, quiet: bool, what="gains", nets=None) -> dict:
+    """The gradient estimator's variance at the initial parameters, per rollout spent, on the
+    training problem (``tune.run``'s: training horizon, smooth surrogate): ``n`` rollouts and
+    their ``n`` antithetic mirrors, each with its own gradient (``tune.rollout_gradients``).
+
+    * plain: ``tr Cov(g) / B`` for a batch of ``B`` independent rollouts;
+    * antithetic: ``B / 2`` pairs, ``tr Cov((g+ + g-) / 2) / (B / 2)``;
+    * linear control variate on the dispersion draws (their means are known): the residual
+      ``tr Cov(g - beta^T (z - E z))``, ``beta`` fitted on the other half of the rollouts
+      (cross-fitted, so no fit to the noise it removes), and the same on the antithetic
+      pair means.
+
+    Ratios below 1 are the factor by which the method cuts the variance at equal rollouts
+    (the batch it saves); per coordinate too (median), since the trace is led by the largest.
+    """
+    t = scn.tune
+    train_h = t.horizon if t.horizon > 0 else scn.sim.horizon
+    problem = tune.make_problem(tune.smooth_surrogate(scn), what, nets, horizon=train_h)
+    theta = tune.initial_theta(problem)
+    key = jax.random.key(t.seed)
+    idx = np.concatenate([np.arange(n), np.arange(n)]).astype(np.int32)
+    signs = np.repeat([1.0, -1.0], n)
+    t0 = time.perf_counter()
+    J, g = tune.rollout_gradients(theta, problem, key, idx, signs=signs)
+    G = np.asarray(jax.vmap(lambda x: ravel_pytree(x)[0])(g), np.float64)
+    J = np.asarray(J, np.float64)
+    wall = time.perf_counter() - t0
+    finite = bool(np.all(np.isfinite(G)) and np.all(np.isfinite(J)))
+    Gp, Gm = G[:n], G[n:]
+    A = 0.5 * (Gp + Gm)
+    Z, mu = _draw_matrix(problem.scn, t.seed, n)
+    Zc = Z - mu
+
+    def var(X):  # per-coordinate variance of one sample
+        return X.var(0, ddof=1)
+
+    def cv_residual(X):
+        """Cross-fitted residual of X on the centred draws (halves swap roles)."""
+        h = n // 2
+        R = np.empty_like(X)
+        for fit, use in ((slice(0, h), slice(h, n)), (slice(h, n), slice(0, h))):
+            zf = Zc[fit] - Zc[fit].mean(0)
+            beta = np.linalg.lstsq(zf, X[fit] - X[fit].mean(0), rcond=None)[0]
+            R[use] = X[use] - Zc[use] @ beta
+        return R
+
+    v_plain = var(Gp)
+    zc = Zc - Zc.mean(0)
+    fit = zc @ np.linalg.lstsq(zc, Gp - Gp.mean(0), rcond=None)[0]
+    r2 = float(var(fit).sum() / v_plain.sum())  # in sample: an upper bound of what it explains
+    live = v_plain > 0  # e.g. a fresh network's hidden layers: no gradient behind a zero output
+    per_rollout = {
+        "plain": v_plain,
+        "antithetic": 2.0 * var(A),  # a pair is 2 rollouts
+        "control_variate": var(cv_residual(Gp)),
+        "antithetic_and_control_variate": 2.0 * var(cv_residual(A)),
+    }
+    mean = Gp.mean(0)
+    rec = {
+        "what": what,
+        "horizon_s": train_h,
+        "rollouts": 2 * n,
+        "parameters": int(G.shape[1]),
+        "draw_regressors": int(Z.shape[1]),
+        "finite": finite,
+        "objective_mean": float(J[:n].mean()),
+        "objective_mean_mirrors": float(J[n:].mean()),
+        "objective_pair_correlation": float(np.corrcoef(J[:n], J[n:])[0, 1]),
+        "draws_in_sample_r2": r2,
+        "grad_norm_of_mean": float(np.linalg.norm(mean)),
+        "wall_s": wall,
+    }
+    for name, v in per_rollout.items():
+        rec[f"{name}_trace_per_rollout"] = float(v.sum())
+        rec[f"{name}_variance_ratio"] = float(v.sum() / v_plain.sum())
+        rec[f"{name}_variance_ratio_median_coordinate"] = float(np.median(v[live] / v_plain[live]))
+        rec[f"{name}_snr_batch_{t.batch}"] = float(
+            np.linalg.norm(mean) / math.sqrt(v.sum() / t.batch)
+        )
+    if not quiet:
+        print(f"gradient variance: {rec}", file=sys.stderr, flush=True)
+    return rec
+
+
+def variance_arms(
+    scn: Scenario, out: Path, n: int, chunk: int, seeds: int, quiet: bool
+) -> list[dict]:
+    """The constant gains tuned by gradient at one rollout budget (``tune.steps *
+    tune.batch``) with each variance reduction: plain, antithetic pairs, two accumulated
+    micro-batches (half the steps), antithetic with the cosine schedule, antithetic and
+    accumulated. Each arm is tuned from ``seeds`` training seeds (``tune.seed = 1 ...``:
+    one tuning run is one optimisation path, so the spread across seeds is the comparison's
+    noise, not the test set's standard error) and scored on the same held-out set; the
+    change is paired against the plain run of the same seed, then averaged over seeds
+    (mean +- standard error across seeds)."""
+    t = scn.tune
+    half = max(1, t.steps // 2)
+    arms = (
+        ("plain", [], "vr_plain"),
+        ("antithetic", ["tune.antithetic=true"], "vr_antithetic"),
+        (f"accumulate 2 ({half} steps)", ["tune.accumulate=2", f"tune.steps={half}"], "vr_acc2"),
+        ("antithetic + cosine", ["tune.antithetic=true", "tune.lr_schedule=cosine"], "vr_anti_cos"),
+        (
+            f"antithetic + accumulate 2 ({half} steps)",
+            ["tune.antithetic=true", "tune.accumulate=2", f"tune.steps={half}"],
+            "vr_anti_acc2",
+        ),
+    )
+    plain: dict[int, np.ndarray] = {}
+    rows = []
+    for label, sets, sub in arms:
+        means, changes, walls, rollouts = [], [], [], None
+        for seed in range(1, seeds + 1):
+            s = scn.with_overrides([*sets, f"tune.seed={seed}"])
+            t0 = time.perf_counter()
+            r = tune.run(s, what="gains", out=out / f"{sub}_seed{seed}", quiet=quiet)
+            walls.append(time.perf_counter() - t0)
+            rollouts = r.metrics["training_rollouts"]
+            J = np.asarray(_evaluate(scn, "gains", None, r.theta, n, chunk)["objective"], float)
+            plain.setdefault(seed, J)
+            means.append(float(J.mean()))
+            changes.append(float(np.mean(J - plain[seed])))
+        rows.append(
+            {
+                "method": label,
+                "seeds": seeds,
+                "objective": _stat_line(np.asarray(means)),
+                "change_vs_plain": _stat_line(np.asarray(changes)),
+                "objective_per_seed": means,
+                "change_per_seed": changes,
+                "training_rollouts": rollouts,
+                "tuning_wall_s_median": float(np.median(walls)),
+            }
+        )
+    return rows
+
+
+def _variance_arms_markdown(rows, n) -> str:
+    lines = [
+        f"Held-out test set: {n} rollouts. Each arm tuned from {rows[0]['seeds']} training "
+        "seeds; mean +- standard error across seeds of the held-out mean objective and of its "
+        "paired change against the plain run of the same seed.",
+        "",
+        "| gradient steps | objective | change vs plain | improved seeds | training rollouts |",
+        "| --- | ---: | ---: | ---: | ---: |",
+    ]
+    for r in rows:
+        o, c = r["objective"], r["change_vs_plain"]
+        better = sum(x < 0 for x in r["change_per_seed"])
+        lines.append(
+            f"| {r['method']} | {_fmt(o['mean'])} +- {_fmt(o.get('stderr'), 2)} | "
+            f"{_fmt(c['mean'])} +- {_fmt(c.get('stderr'), 2)} | {better} / {r['seeds']} | "
+            f"{r['training_rollouts']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _variance_markdown(recs) -> str:
+    lines = [
+        "| parameters | estimator | variance per rollout (ratio to plain, trace) | "
+        "median coordinate ratio | SNR at the tuning batch |",
+        "| --- | --- | ---: | ---: | ---: |",
+    ]
+    for r in recs:
+        snr_key = next(k for k in r if k.startswith("plain_snr_batch_"))
+        b = snr_key.rsplit("_", 1)[1]
+        for name in ("plain", "antithetic", "control_variate", "antithetic_and_control_variate"):
+            lines.append(
+                f"| {r['what']} | {name.replace('_', ' ')} | {r[f'{name}_variance_ratio']:.3f} | "
+                f"{r[f'{name}_variance_ratio_median_coordinate']:.3f} | "
+                f"{r[f'{name}_snr_batch_{b}']:.2f} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--preset", choices=list(PRESETS), default="paper")
@@ -365,6 +604,31 @@ def main(argv=None) -> int:
         "--gradient-horizons-nets",
         metavar="FILE",
         help="also for the gain network of these networks (rvdjax.control.networks checkpoint)",
+    )
+    p.add_argument(
+        "--variance",
+        type=int,
+        default=0,
+        metavar="N",
+        help="the gradient estimator's variance from N rollouts and their antithetic mirrors "
+        "(plain, antithetic, control variate; gains, and the warm-started network unless "
+        "--skip-network); writes variance.md",
+    )
+    p.add_argument(
+        "--variance-arms",
+        type=int,
+        default=0,
+        metavar="SEEDS",
+        help="the constant gains tuned at the same budget plain, antithetic, accumulated, "
+        "antithetic + cosine, from SEEDS training seeds each; held-out scores "
+        "(variance_arms.md)",
+    )
+    p.add_argument(
+        "--warm-seeds",
+        type=int,
+        default=0,
+        metavar="SEEDS",
+        help="repeat the warm start's three arms with SEEDS training seeds (warm_seeds.md)",
     )
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--out", default="out/gain_tuning")
@@ -413,6 +677,39 @@ def main(argv=None) -> int:
             results["gradient_horizons"] += gradient_horizons(
                 scn, hs, 8, args.quiet, "network", nets
             )
+    if args.variance:
+        recs = [gradient_variance(scn, args.variance, args.quiet)]
+        if not args.skip_network:
+            recs.append(
+                gradient_variance(
+                    scn,
+                    args.variance,
+                    args.quiet,
+                    "network",
+                    tune.load_or_train_networks(scn, "fresh"),
+                )
+            )
+        results["gradient_variance"] = recs
+        (out / "variance.md").write_text(_variance_markdown(recs))
+        print(_variance_markdown(recs))
+    if args.warm_seeds:
+        ws = warm_start_seeds(scn, out, n, args.chunk, args.warm_seeds, args.quiet)
+        results["warm_start_seeds"] = ws
+        lines = ["| seed | " + " | ".join(ws["per_seed"][0]["objectives"]) + " | network change |"]
+        lines.append("| --- " * (len(ws["per_seed"][0]["objectives"]) + 2) + "|")
+        for x in ws["per_seed"]:
+            c = x["network_change_vs_better_continuation"]
+            vals = " | ".join(_fmt(v) for v in x["objectives"].values())
+            lines.append(f"| {x['seed']} | {vals} | {_fmt(c['mean'])} +- {_fmt(c['stderr'], 2)} |")
+        c = ws["network_change_across_seeds"]
+        lines += ["", f"Across seeds: {_fmt(c['mean'])} +- {_fmt(c['stderr'], 2)}."]
+        (out / "warm_seeds.md").write_text("\n".join(lines) + "\n")
+        print("\n".join(lines))
+    if args.variance_arms:
+        rows = variance_arms(scn, out, n, args.chunk, args.variance_arms, args.quiet)
+        results["variance_arms"] = rows
+        (out / "variance_arms.md").write_text(_variance_arms_markdown(rows, n))
+        print(_variance_arms_markdown(rows, n))
     (out / "results.json").write_text(
         json.dumps(json_value(results), indent=2, allow_nan=False) + "\n"
     )

@@ -8,6 +8,15 @@ executable) compiles each program once. The directory is
 ``.pytest_cache/jax-compilation-cache-locked`` under the repository (set
 ``JAX_COMPILATION_CACHE_DIR`` to use another one); subprocesses inherit it through the
 environment. Reads and writes are locked (a size limit, far above what the suite writes).
+
+XLA's CPU code generation: the suite compiles with the classic (not the MLIR fusion)
+emitters and LLVM at -O0 (:data:`TEST_XLA_FLAGS`, appended to ``XLA_FLAGS`` and so inherited
+by every subprocess and notebook kernel). The programs and their floating-point semantics
+are the same (XLA's CPU fast math stays off); they compile in about half the time and run
+slower, which suits tests of small batches. Measured on a paper-scenario value-and-grad of
+2 rollouts: 16.0 s -> 7.5 s compile; ``tests/sim/test_closed_loop.py`` cold: 112 s -> 77 s.
+``RVDJAX_TEST_XLA_DEFAULTS=1`` runs the suite with XLA's default code generation instead.
+Benchmarks never use these flags.
 """
 
 import os
@@ -23,6 +32,12 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 # A size limit makes JAX lock the cache (filelock) around every read and write: without it a
 # process can read an entry another process is still writing (a segfault in deserialising).
 os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(16 * 2**30))
+
+#: XLA flags of the test processes (module doc).
+TEST_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false", "--xla_backend_optimization_level=0")
+if os.environ.get("RVDJAX_TEST_XLA_DEFAULTS") != "1":
+    _flags = os.environ.get("XLA_FLAGS", "").split()
+    os.environ["XLA_FLAGS"] = " ".join(_flags + [f for f in TEST_XLA_FLAGS if f not in _flags])
 
 import jax  # noqa: E402
 

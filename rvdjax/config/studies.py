@@ -155,6 +155,10 @@ def _weight(default: float, unit: str, doc: str) -> Any:
     return field(default, "float", unit, "objective weight of " + doc, range=NONNEGATIVE)
 
 
+def _check_antithetic(v: bool, obj: Any, path: str) -> str | None:
+    return f"tune.batch = {obj.batch} is odd" if v and obj.batch % 2 else None
+
+
 @dataclasses.dataclass(frozen=True)
 class TuneConfig(Section):
     """Differentiable controller tuning: objective, optimiser, budget, baseline.
@@ -239,6 +243,24 @@ class TuneConfig(Section):
         "learning-rate schedule of the gradient steps: constant, or cosine (decays the rate "
         "to 0 over tune.steps, optax.cosine_decay_schedule)",
         choices=("constant", "cosine"),
+    )
+    antithetic: bool = field(
+        False,
+        "bool",
+        "",
+        "gradient steps on antithetic pairs: the batch is batch/2 rollouts and their mirrors "
+        "(every Gaussian draw negated, every uniform one reflected; rvdjax.studies.dispersion), "
+        "so batch must be even",
+        rule="false, or true with an even tune.batch",
+        check=_check_antithetic,
+    )
+    accumulate: int = field(
+        1,
+        "int",
+        "",
+        "micro-batches of tune.batch rollouts whose gradients are averaged per step (an "
+        "effective batch of accumulate * batch at the memory of one batch)",
+        range=Range(lo=1, lo_incl=True),
     )
     clip_norm: float = field(
         1.0,

@@ -5,6 +5,12 @@ Interface: ``rvdjax.control.base.Controller``; ``rvdjax.sim.build.controller(scn
 nets=nets)`` builds it and its parameters from a scenario (``nets``:
 ``rvdjax.control.networks.Networks``).
 
+It wraps a ``FixedTimeSMC`` (field ``smc``) with all its options: ``guided`` (the errors
+``rho``, ``sigma_e`` are against the moving reference ``D(t)`` of the transfer planned at the
+first sample, equations.md C17; unguided, against ``D``: ``rho`` is the measured error twist),
+``saturation_aware`` and ``smooth`` (its law). Below, ``rho`` and ``s`` are those errors
+(``FixedTimeSMC.errors``): the networks and the estimator see the errors the law controls.
+
 Every ``period`` control samples (a *tick*, ``t - 1`` being the previous tick) the controller
 
 1. computes ``s(t)`` (Eq. 16) from the measurement and the 36 features ``x_G(t)`` of
@@ -23,17 +29,20 @@ Every ``period`` control samples (a *tick*, ``t - 1`` being the previous tick) t
    ks``, static part ``ks0``), so the recursion is a stable filter of the gradient
    (``gamma + gamma (1 - gamma) < 1``), not an unbounded integrator;
 4. applies ``ks1, ks2 = band_gains(u_net + m)`` (``floor ks0 < ks < cap ks0``) in the control
-   law of Eq. 18 (corrected, ``FixedTimeSMC.law``) until the next tick.
+   law of Eq. 18 (corrected, ``smc.law``: guided, saturation-aware, smooth as configured)
+   until the next tick.
 
 Between ticks the gains are held and the law runs at every sample. Everything is pure
 ``jax.numpy``: the controller state (counter, previous-tick features, momentum terms,
-prediction) is carried by the closed loop's ``lax.scan``, so rollouts ``vmap`` and the whole
-loop differentiates (``jax.grad`` of a rollout metric with respect to ``NNSMCParams``).
-In ``mode = "continuous"`` the tick's gains are re-evaluated at each solver stage from that
-stage's measurement (the state advances once per period).
+prediction; guided, the plan) is carried by the closed loop's ``lax.scan``, so rollouts
+``vmap`` and the whole loop differentiates (``jax.grad`` of a rollout metric with respect
+to ``NNSMCParams``). In ``mode = "continuous"`` the tick's gains are re-evaluated at each
+solver stage from that stage's measurement (the state advances once per period).
 
 Fixed time: with ``ks >= floor ks0`` at all times, each ``s_i`` still reaches 0 within
-``reaching_time_bound(floor ks1_0, floor ks2_0, l1, l2)`` (``NNSMC.guaranteed_reach_time``).
+``reaching_time_bound(floor ks1_0, floor ks2_0, l1, l2)`` (``NNSMC.guaranteed_reach_time``;
+like the SMC's, the bound assumes unbounded inputs: it does not hold with
+``smc.saturation_aware``).
 """
 
 from __future__ import annotations
@@ -45,6 +54,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from rvdjax.control.base import Controller, ControllerState, Measurement
+from rvdjax.control.guidance import Plan
 from rvdjax.control.networks import (
     Networks,
     band_gains,
@@ -89,7 +99,10 @@ class NNSMCState(ControllerState):
     ``k``: samples seen (int32); ``rho_prev``, ``s_prev``, ``phi_prev``: the previous tick's
     ``rho``, ``s``, ``phi_s`` ``[6]``; ``m1``, ``m2``: the momentum terms ``m(t-1)``,
     ``m(t-2)`` ``[12]``; ``u``: the gain offsets in use ``[12]``; ``y_e``: the estimator's
-    prediction of ``n(rho)`` at the next tick ``[6]``; ``cost``: its ``J``.
+    prediction of ``n(rho)`` at the next tick ``[6]``; ``cost``: its ``J``. ``plan``,
+    ``planned`` (bool): as ``GuidedState``, the transfer planned at the first sample, when
+    the wrapped SMC is guided; ``None`` otherwise (fixed per controller, so the pytree's
+    structure is fixed under ``lax.scan`` and ``vmap``).
     """
 
     k: Array
@@ -101,18 +114,23 @@ class NNSMCState(ControllerState):
     u: Array
     y_e: Array
     cost: Array
+    plan: Plan | None = None
+    planned: Array | None = None
 
 
 class NNSMC(Controller):
-    """NN-tuned fixed-time SMC (module doc). ``period``: control samples per network tick;
-    ``online``: run the momentum adaptation (``False``: offline-trained gains only)."""
+    """NN-tuned fixed-time SMC (module doc). ``smc``: the wrapped SMC (its static options:
+    ``guided``, ``saturation_aware``, ``smooth``); ``period``: control samples per network
+    tick; ``online``: run the momentum adaptation (``False``: offline-trained gains only)."""
 
+    smc: FixedTimeSMC = FixedTimeSMC()
     period: int = eqx.field(static=True, default=10)
     online: bool = eqx.field(static=True, default=True)
 
-    def surface(self, meas: Measurement, state, params: NNSMCParams) -> Float[Array, "6"]:
-        """Eq. 16 at the state of ``meas`` with the static gains."""
-        return sliding_surface(meas.rho, meas.rel.sigma, params.smc.gains)
+    def surface(self, meas: Measurement, state: NNSMCState, params: NNSMCParams):
+        """Eq. 16 at the state of ``meas`` with the static gains (against ``D(t)`` of the
+        state's plan when guided: ``FixedTimeSMC.surface``). ``[6]``."""
+        return self.smc.surface(meas, state, params.smc)
 
     def nominal_chaser(self, params: NNSMCParams) -> RigidBody:
         return params.smc.model.chaser
@@ -129,13 +147,13 @@ class NNSMC(Controller):
         return float(np.max(reaching_time_bound(ks1, ks2, np.asarray(g.l1), np.asarray(g.l2))))
 
     def init(self, params: NNSMCParams, dtype) -> NNSMCState:
-        g = params.smc.gains
+        base = self.smc.init(params.smc, dtype)  # s, ks1, ks2 (and the unplanned plan)
         z6 = jnp.zeros(6, dtype)
         z12 = jnp.zeros(12, dtype)
         return NNSMCState(
-            s=z6,
-            ks1=g.ks1.astype(dtype),
-            ks2=g.ks2.astype(dtype),
+            s=base.s,
+            ks1=base.ks1,
+            ks2=base.ks2,
             k=jnp.zeros((), jnp.int32),
             rho_prev=z6,
             s_prev=z6,
@@ -145,15 +163,23 @@ class NNSMC(Controller):
             u=z12,
             y_e=z6,
             cost=jnp.zeros((), dtype),
+            plan=getattr(base, "plan", None),
+            planned=getattr(base, "planned", None),
         )
 
-    def gains(self, meas: Measurement, state: NNSMCState, params: NNSMCParams):
-        """The tick update: ``(ks1, ks2, s, new tick fields)`` as if ``meas`` were at a tick."""
+    def gains(
+        self, meas: Measurement, state: NNSMCState, params: NNSMCParams, plan: Plan | None = None
+    ):
+        """The tick update: ``(ks1, ks2, s, new tick fields)`` as if ``meas`` were at a tick.
+
+        ``plan``: the reference's plan when guided (``smc.plan``); ``rho``, ``s`` are the
+        errors against it (``FixedTimeSMC.errors``; unguided: the measured ``rho``).
+        """
         g = params.smc.gains
         nets = params.nets
         floor, cap = params.gain_floor, params.gain_cap
-        rho = meas.rho
-        s = sliding_surface(rho, meas.rel.sigma, g)
+        rho, sigma_e, _ = self.smc.errors(meas, params.smc, plan)
+        s = sliding_surface(rho, sigma_e, g)
         first = state.k == 0
         rho_p = jnp.where(first, rho, state.rho_prev)
         s_p = jnp.where(first, s, state.s_prev)
@@ -177,12 +203,14 @@ class NNSMC(Controller):
         return ks1, ks2, s, (rho, s, phi, m, u, y_e, cost(y_e))
 
     def __call__(self, meas: Measurement, state: NNSMCState, params: NNSMCParams):
-        ks1_t, ks2_t, s, (rho, s_t, phi, m, u, y_e, J) = self.gains(meas, state, params)
+        guided = self.smc.guided
+        plan = self.smc.plan(meas, state, params.smc) if guided else None
+        ks1_t, ks2_t, s, (rho, s_t, phi, m, u, y_e, J) = self.gains(meas, state, params, plan)
         tick = (state.k % self.period) == 0
         sel = lambda new, old: jnp.where(tick, new, old)
         ks1 = sel(ks1_t, state.ks1)
         ks2 = sel(ks2_t, state.ks2)
-        force, torque, _ = FixedTimeSMC().law(meas, params.smc, ks1, ks2)
+        force, torque, _ = self.smc.law(meas, params.smc, ks1, ks2, plan)
         new = NNSMCState(
             s=s,
             ks1=ks1,
@@ -196,5 +224,7 @@ class NNSMC(Controller):
             u=sel(u, state.u),
             y_e=sel(y_e, state.y_e),
             cost=sel(J, state.cost),
+            plan=plan,
+            planned=jnp.ones((), bool) if guided else None,
         )
         return force, torque, new

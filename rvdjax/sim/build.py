@@ -247,18 +247,15 @@ def _build_smc(scn: Scenario, dtype, nets, online) -> tuple[Controller, Any]:
 
 
 def _build_nn_smc(scn: Scenario, dtype, nets, online) -> tuple[Controller, Any]:
-    if scn.guidance.enabled or scn.controller.reaching_saturation:
-        raise ConfigError(
-            "controller 'nn_smc' tracks D, not the approach reference: it takes "
-            "guidance.enabled = false and controller.reaching_saturation = false",
-            "guidance.enabled",
-        )
+    """The NN-tuned SMC wrapping the scenario's SMC (guided, saturation-aware, smooth as
+    configured: :func:`_smc`)."""
     if nets is None:
         raise ConfigError(
             "controller 'nn_smc' needs its networks (nets: an rvdjax.control.networks "
             "checkpoint, e.g. --nets FILE)"
         )
-    return NNSMC(period=scn.nn.period_steps, online=online), nn_smc_params(scn, nets, dtype)
+    ctrl = NNSMC(smc=_smc(scn), period=scn.nn.period_steps, online=online)
+    return ctrl, nn_smc_params(scn, nets, dtype)
 
 
 _BUILDERS: dict[type, Callable[..., tuple[Controller, Any]]] = {

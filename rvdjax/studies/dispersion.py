@@ -22,6 +22,12 @@ and inertia times ``mismatch.*_factor * U(1 - spread, 1 + spread)``
 (``Controller.with_nominal_chaser``); the disturbance amplitude is multiplied by
 ``U(disturbance_scale)``, ``U(disturbance_phase)`` is added to its phase and the ``random``
 kind gets its own key.
+
+Antithetic rollouts (``sign = -1``, for variance reduction in tuning): the mirror of rollout
+``i`` uses the same keys with every Gaussian draw negated (``pose_xi``, ``twist`` and the
+measurement noise, through the noise factors ``-L``) and every uniform draw reflected about
+the middle of its range (``lo + hi - u``; for the uniform pose, ``-xi``). The ``random``
+disturbance's own draws are shared, not mirrored. ``sign = +1`` is rollout ``i`` exactly.
 """
 
 from __future__ import annotations
@@ -48,12 +54,14 @@ def rollout_key(seed: int, index) -> Any:
 
 
 def make_draws(scn: Scenario) -> Callable[[Any], dict]:
-    """``draws(key_i) -> dict``: the dispersion draws of the rollout with key ``key_i``.
+    """``draws(key_i, sign=1) -> dict``: the dispersion draws of the rollout with key ``key_i``
+    (``sign = -1``: its antithetic mirror, module doc).
 
     ``pose_xi`` [6] (rad, m; 0 for ``pose = "none"``), ``twist`` [6] (added to sigma),
     ``mass_factor`` and ``inertia_factor`` (nominal / true, mismatch factors included),
-    ``disturbance_scale``, ``disturbance_phase``, ``disturbance_key`` and ``noise_key``
-    (the key of ``closed_loop.simulate``). Key schedule: see the module docstring.
+    ``disturbance_scale``, ``disturbance_phase``, ``disturbance_key``, ``noise_key``
+    (the key of ``closed_loop.simulate``) and ``noise_sign`` (+-1, the measurement
+    noise's). Key schedule: see the module docstring.
     """
     dtype = build.resolve_dtype(scn.sim.dtype)
     d: DispersionConfig = scn.dispersion
@@ -68,10 +76,16 @@ def make_draws(scn: Scenario) -> Callable[[Any], dict]:
     half_width = c(d.pose_half_width)
     twist_std = c(d.twist_std)
 
-    def uniform(k, lo, hi):
-        return jax.random.uniform(k, (), dtype, c(lo), c(hi))
+    def draws(key, sign=1.0) -> dict:
+        mirror = jnp.asarray(sign, dtype) < 0
 
-    def draws(key) -> dict:
+        def uniform(k, lo, hi):
+            u = jax.random.uniform(k, (), dtype, c(lo), c(hi))
+            return jnp.where(mirror, c(lo) + c(hi) - u, u)
+
+        def symmetric(x):
+            return jnp.where(mirror, -x, x)
+
         k_init, k_mis, k_dist, k_noise = jax.random.split(key, 4)
         k_pose, k_twist = jax.random.split(k_init)
         k_mass, k_inertia = jax.random.split(k_mis)
@@ -79,12 +93,12 @@ def make_draws(scn: Scenario) -> Callable[[Any], dict]:
         if d.pose == "none":
             xi = jnp.zeros(6, dtype)
         elif pose_factor is not None:
-            xi = pose_factor @ jax.random.normal(k_pose, (6,), dtype)
+            xi = symmetric(pose_factor @ jax.random.normal(k_pose, (6,), dtype))
         else:
-            xi = half_width * jax.random.uniform(k_pose, (6,), dtype, -1.0, 1.0)
+            xi = symmetric(half_width * jax.random.uniform(k_pose, (6,), dtype, -1.0, 1.0))
         return {
             "pose_xi": xi,
-            "twist": twist_std * jax.random.normal(k_twist, (6,), dtype),
+            "twist": symmetric(twist_std * jax.random.normal(k_twist, (6,), dtype)),
             "mass_factor": mm.mass_factor
             * uniform(k_mass, 1.0 - d.mass_spread, 1.0 + d.mass_spread),
             "inertia_factor": mm.inertia_factor
@@ -93,6 +107,7 @@ def make_draws(scn: Scenario) -> Callable[[Any], dict]:
             "disturbance_phase": uniform(k_phase, *d.disturbance_phase),
             "disturbance_key": k_random,
             "noise_key": k_noise,
+            "noise_sign": jnp.where(mirror, -1.0, 1.0).astype(dtype),
         }
 
     return draws
@@ -125,10 +140,17 @@ def disperse(sim: closed_loop.Simulation, dr: dict, d: DispersionConfig) -> clos
             dr["disturbance_key"],
         ),
     )
+    noise, mirror = sim.noise, dr["noise_sign"] < 0  # -L: the antithetic measurement noise
+    flip = lambda L: jnp.where(mirror, -L, L)
+    noise = eqx.tree_at(
+        lambda n: (n.pose_factor, n.twist_factor),
+        noise,
+        (flip(noise.pose_factor), flip(noise.twist_factor)),
+    )
     return eqx.tree_at(
-        lambda s: (s.x0.rel, s.params, s.disturbance),
+        lambda s: (s.x0.rel, s.params, s.disturbance, s.noise),
         sim,
-        (RelativeState(R0, p0, sigma0), params, dist_i),
+        (RelativeState(R0, p0, sigma0), params, dist_i, noise),
     )
 
 
@@ -138,9 +160,11 @@ def dispersed_rollout(
     d: DispersionConfig,
     base_key,
     index,
+    sign=1.0,
 ) -> tuple[closed_loop.Trajectory, dict]:
     """``(trajectory, draws)`` of rollout ``index`` of ``base_key = key(seed)``: the draws of
     ``fold_in(base_key, index)``, applied to ``sim`` (:func:`disperse`) and simulated with the
-    drawn noise key. Pure; ``vmap`` it over ``index``."""
-    dr = draws(jax.random.fold_in(base_key, index))
+    drawn noise key. ``sign = -1``: the rollout's antithetic mirror (module doc). Pure;
+    ``vmap`` it over ``index`` (and ``sign``)."""
+    dr = draws(jax.random.fold_in(base_key, index), sign)
     return closed_loop.simulate(disperse(sim, dr, d), dr["noise_key"]), dr

@@ -31,7 +31,7 @@ import numpy as np
 import optax
 from jaxtyping import Array
 
-from rvdjax.config import Scenario
+from rvdjax.config import ConfigError, Scenario
 from rvdjax.control.networks import (
     Networks,
     Scales,
@@ -152,6 +152,14 @@ def collect(scn: Scenario, n_per_scenario: int, key, *, scenarios=("A", "B")) ->
     ``n_per_scenario`` rollouts each, noise as in ``scn``; rollout ``i`` has gains
     ``ks0 * gain_spread^U(-1, 1)`` per axis and noise key from ``key``. One jitted call.
     """
+    if scn.guidance.enabled or scn.noise.latency_steps:
+        raise ConfigError(
+            "offline training of the NN-SMC's networks learns from errors against the fixed "
+            "docked configuration D without measurement latency: it takes guidance.enabled "
+            "= false and noise.latency_steps = 0 (for a guided scenario, start the gain "
+            "network from the tuned gains instead: rvdjax tune --what network --nets fresh)",
+            "guidance.enabled" if scn.guidance.enabled else "noise.latency_steps",
+        )
     cfg = scn.nn
     P = cfg.period_steps
     dtype = build.resolve_dtype(scn.sim.dtype)

@@ -27,7 +27,8 @@ TINY = [
 
 def test_quick_bench_prints_one_json_object_with_the_keys():
     env = dict(os.environ, JAX_PLATFORMS="cpu")
-    env.pop("XLA_FLAGS", None)
+    flags = env.get("XLA_FLAGS", "").split()  # one device (the test process's codegen flags)
+    env["XLA_FLAGS"] = " ".join(f for f in flags if "host_platform_device_count" not in f)
     proc = subprocess.run(
         [sys.executable, "-m", "rvdjax", "bench", "--quick", "--json", *TINY],
         capture_output=True,

@@ -1,4 +1,5 @@
-"""rvdjax.nn_smc: the NN-tuned SMC in the closed loop (vmap, grad, momentum state, Monte Carlo)."""
+"""rvdjax.nn_smc: the NN-tuned SMC in the closed loop (vmap, grad, momentum state, Monte Carlo),
+on the paper's scenario and wrapping the guided, saturation-aware SMC of the flight-like preset."""
 
 import functools
 
@@ -7,8 +8,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax.flatten_util import ravel_pytree
 
-from rvdjax.config import Scenario
+from rvdjax.config import Scenario, preset
 from rvdjax.control import networks as nn
 from rvdjax.control import nn_smc, smc
 from rvdjax.sim import build, closed_loop
@@ -61,38 +63,6 @@ def test_untrained_nn_smc_is_the_conventional_smc():
     for k in ("rho", "force", "torque", "s", "rel_position", "ks1", "ks2"):
         np.testing.assert_allclose(getattr(tr, k), getattr(ref, k), rtol=1e-9, atol=1e-9)
     assert not np.allclose(tr.force[0], tr.force[1])  # vmap over noise keys
-
-
-def test_vmapped_closed_loop_gains_in_band_and_grad_finite_matching_fd():
-    # one test (one worker under xdist): the value-and-grad compile is the expensive part
-    nets = _random_nets(jax.random.key(2), scale=1.0)
-    sim = _with(_nn_sim(nets), alpha=jnp.asarray(2.0))
-    (val, tr), g = _VG(sim.params, sim)
-
-    # forward: gains in the band, held between ticks, changed by the networks
-    assert tr.ks1.shape == (2, sim.n_steps, 6)
-    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(tr))
-    ks0 = np.asarray(SCN.controller.ks1)
-    f, c = SCN.nn.gain_floor, SCN.nn.gain_cap
-    P = SCN.nn.period_steps
-    off_tick = np.arange(sim.n_steps) % P != 0
-    for k in (tr.ks1, tr.ks2):
-        k = np.asarray(k)
-        assert np.all(k >= f * ks0) and np.all(k <= c * ks0)
-        np.testing.assert_array_equal(k[:, off_tick], k[:, np.flatnonzero(off_tick) - 1])
-        assert np.max(np.abs(k - ks0)) > 0.05
-    assert not np.allclose(tr.force[0], tr.force[1])
-
-    # gradient: finite everywhere, reaches the networks, matches central differences
-    assert np.isfinite(float(val))
-    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(g))
-    assert abs(float(g.alpha)) > 0
-    assert float(jnp.max(jnp.abs(g.nets.gain["output"]["kernel"]))) > 0
-    assert float(jnp.max(jnp.abs(g.nets.estimator["hidden"]["kernel"]))) > 0  # online update
-    h = 1e-5
-    fwd = lambda a: float(_VG(_with(sim, alpha=jnp.asarray(a)).params, sim)[0][0])
-    fd = (fwd(2.0 + h) - fwd(2.0 - h)) / (2 * h)
-    assert float(g.alpha) == pytest.approx(fd, rel=1e-4, abs=1e-10)
 
 
 _CALL = jax.jit(lambda c, m, s, p: c(m, s, p), static_argnums=0)
@@ -166,3 +136,105 @@ def test_by_name_in_montecarlo_runs_vmapped():
         assert v.shape == (3,) and np.all(np.isfinite(v)), k
     # the rollouts differ (each has its own dispersion draw and noise)
     assert np.unique(np.asarray(res.metrics["delta_v"])).size == 3
+
+
+# ------------------------------------------ the flight-like preset: the guided SMC wrapped
+
+# 3 s (30 periods, 3 network ticks) of the realistic preset: guided, saturation-aware SMC,
+# noisy navigation with latency, PWM thrusters and wheels; every sample recorded
+REAL = preset("realistic").replace(sim={"horizon": 3.0, "save_every": 1, "solver": "euler"})
+REAL_SCALES = build.nn_scales(REAL)
+
+
+def test_zero_offset_nn_smc_on_the_realistic_preset_is_its_guided_saturation_aware_smc():
+    nets = nn.init_networks(jax.random.key(1), 4, REAL_SCALES)  # zero gain offsets
+    ctrl, params = build.controller(REAL, "nn_smc", nets=nets, online=False)
+    smc_ctrl, smc_params = build.controller(REAL, "smc")
+    assert ctrl.smc == smc_ctrl and smc_ctrl.guided and smc_ctrl.saturation_aware
+    ref = BATCH(build.simulation(REAL, smc_ctrl, smc_params, warn=False), KEYS)
+    tr = BATCH(build.simulation(REAL, ctrl, params, warn=False), KEYS)
+    for k in ("force", "torque", "s", "s_true", "ks1", "ks2", "rho"):
+        np.testing.assert_allclose(getattr(tr, k), getattr(ref, k), rtol=1e-12, atol=1e-12)
+    # not trivially equal: the reaching term is cut by the limits, the rollouts differ
+    assert np.max(np.abs(np.asarray(ref.torque))) == pytest.approx(REAL.controller.torque_limit)
+    assert not np.allclose(tr.force[0], tr.force[1])
+
+
+def test_guided_nn_smc_features_and_estimator_see_the_errors_against_the_reference():
+    nets = _random_nets(jax.random.key(5), scale=0.7)
+    ctrl, params = build.controller(REAL, "nn_smc", nets=nets, online=False)
+    x0 = build.initial_state(REAL)
+    meas = closed_loop.measure(
+        x0, build.desired_pose(REAL), build.noise(REAL), KEYS[0], jnp.asarray(0.0)
+    )
+    state0 = ctrl.init(params, jnp.float64)
+    force, torque, state = _CALL(ctrl, meas, state0, params)
+    # oracle: the guided SMC's plan and errors, the networks on them (first tick: t-1 = t)
+    plan = ctrl.smc.plan(meas, state0, params.smc)
+    rho, sigma_e, _ = ctrl.smc.errors(meas, params.smc, plan)
+    assert float(jnp.max(jnp.abs(rho - meas.rho))) > 1.0  # D(t) is far from D at t = 0
+    g = params.smc.gains
+    s = smc.sliding_surface(rho, sigma_e, g)
+    phi0 = smc.reaching_law(s, g.ks1, g.ks2, g.l1, g.l2)
+    u = nn.gain_offset(nets, nn.features(rho, rho, s, s, phi0, phi0, nets.scales))
+    ks1 = nn.band_gains(u[:6], g.ks1, params.gain_floor, params.gain_cap)
+    ks2 = nn.band_gains(u[6:], g.ks2, params.gain_floor, params.gain_cap)
+    phi = smc.reaching_law(s, ks1, ks2, g.l1, g.l2)
+    y_e = nn.estimate(nets, nn.features(rho, rho, s, s, phi, phi0, nets.scales))
+    for got, want in ((state.u, u), (state.ks1, ks1), (state.ks2, ks2), (state.s, s),
+                      (state.rho_prev, rho), (state.y_e, y_e)):  # fmt: skip
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-14)
+    assert bool(state.planned) and not bool(state0.planned)
+    jax.tree.map(np.testing.assert_array_equal, state.plan, plan)
+    np.testing.assert_allclose(ctrl.surface(meas, state, params), s, rtol=1e-12, atol=1e-14)
+    f_ref, t_ref, _ = ctrl.smc.law(meas, params.smc, ks1, ks2, plan)
+    np.testing.assert_allclose(force, f_ref, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(torque, t_ref, rtol=1e-12, atol=1e-14)
+
+
+def test_vmapped_closed_loop_gains_in_band_and_grad_finite_matching_fd():
+    """The online NN-SMC wrapping the guided, saturation-aware SMC of the flight-like preset
+    with smooth actuators (the tuning surrogate: a pulse's quantisation has no gradient):
+    gains in the band and held between ticks; the gradient finite, reaching the networks,
+    and matching central differences in ``alpha`` and along a random direction of the gain
+    network's weights. One test (one worker): the value-and-grad compile is the expensive
+    part; the unguided NN-SMC's gradient is checked the same way in tests/studies/test_tune.py."""
+    scn = REAL.replace(actuators={"smooth": True, "pwm": False})
+    nets = _random_nets(jax.random.key(7), scale=1.0)
+    ctrl, params = build.controller(scn, "nn_smc", nets=nets, online=True)
+    assert ctrl.smc.guided and ctrl.smc.saturation_aware and ctrl.smc.smooth
+    sim = _with(build.simulation(scn, ctrl, params, warn=False), alpha=jnp.asarray(2.0))
+    (val, tr), g = _VG(sim.params, sim)
+
+    # forward: gains in the band, held between ticks, changed by the networks
+    assert tr.ks1.shape == (2, sim.n_steps, 6)
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(tr))
+    ks0 = np.asarray(scn.controller.ks1)
+    f, c = scn.nn.gain_floor, scn.nn.gain_cap
+    off_tick = np.arange(sim.n_steps) % scn.nn.period_steps != 0
+    for k in (tr.ks1, tr.ks2):
+        k = np.asarray(k)
+        assert np.all(k >= f * ks0) and np.all(k <= c * ks0)
+        np.testing.assert_array_equal(k[:, off_tick], k[:, np.flatnonzero(off_tick) - 1])
+        assert np.max(np.abs(k - ks0)) > 1e-3
+    assert not np.allclose(tr.force[0], tr.force[1])
+
+    # gradient: finite everywhere, reaches the networks, matches central differences
+    assert np.isfinite(float(val))
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(g))
+    assert abs(float(g.alpha)) > 0
+    assert float(jnp.max(jnp.abs(g.nets.estimator["hidden"]["kernel"]))) > 0  # online update
+    h = 1e-5
+    fwd_a = lambda a: float(_VG(_with(sim, alpha=jnp.asarray(a)).params, sim)[0][0])
+    fd = (fwd_a(2.0 + h) - fwd_a(2.0 - h)) / (2 * h)
+    assert float(g.alpha) == pytest.approx(fd, rel=1e-4, abs=1e-10)
+    flat, unravel = ravel_pytree(sim.params.nets.gain)
+    gf = np.asarray(ravel_pytree(g.nets.gain)[0])
+    assert np.count_nonzero(gf) > 0.5 * gf.size
+    v = np.random.default_rng(0).standard_normal(gf.shape[0])
+
+    def fwd(w):
+        return float(_VG(eqx.tree_at(lambda p: p.nets.gain, sim.params, unravel(w)), sim)[0][0])
+
+    fd = (fwd(flat + h * v) - fwd(flat - h * v)) / (2 * h)
+    assert gf @ v == pytest.approx(fd, rel=1e-4, abs=1e-10)

@@ -248,7 +248,7 @@ def free_invariants(xs):
 
 
 FREE_DT, FREE_BLOCKS, FREE_INNER = 0.1, 100, 100  # tsit5, 1e4 steps = 1000 s
-FREE_DTS = (FREE_DT, FREE_DT / 2)  # the second one for the convergence order
+FREE_DTS = (FREE_DT, 2 * FREE_DT)  # the second one for the convergence order
 
 
 @functools.cache
@@ -323,7 +323,11 @@ def test_torque_free_float32():
 def test_group_step_convergence_order(solver, order):
     """The RKMK step keeps the order of its Runge-Kutta method (tsit5; the RK4 tableau of
     rvdjax.integrate): the global error of the torque-free chaser's inertial straight line
-    (closed form r_c - r_t = d0 + dv0 t) at dt = 0.1 s and 0.05 s, t = 100 ... 500 s."""
+    (closed form r_c - r_t = d0 + dv0 t) at dt = 0.2 s and 0.1 s, t = 200 ... 1000 s.
+
+    Not at 0.1 and 0.05 s: tsit5's error there (1.5e-9 m at 500 s) is within a decade of
+    the rounding part of the trajectory, about 2e-10 m (measured: it is what changes
+    between XLA's code generators), so the observed order moved with the compiler."""
     x0, xs = free_run(solver, jnp.float64)
     inv0 = free_invariants(stack(x0))
     errs = []
@@ -331,14 +335,14 @@ def test_group_step_convergence_order(solver, order):
         inv = free_invariants(block(xs, b))
         t = dt * FREE_INNER * np.arange(1, FREE_BLOCKS + 1)
         errs.append(np.linalg.norm(inv["d"] - (inv0["d"][0] + t[:, None] * inv0["dv"][0]), axis=-1))
-    # same physical times t = 10 (k + 1) s: coarse block k, fine block 2 k + 1
+    # same physical times t = 20 (k + 1) s: coarse (dt 0.2) block k, fine (dt 0.1) block 2k + 1
     k = np.arange(9, 50)
-    coarse, fine = errs[0][k], errs[1][2 * k + 1]
+    coarse, fine = errs[1][k], errs[0][2 * k + 1]
     p = np.log2(coarse / fine)
     print(f"{solver}: observed orders {p.min():.2f} .. {p.max():.2f}, "
-          f"errors at 500 s: {coarse[-1]:.1e} m (dt 0.1), {fine[-1]:.1e} m (dt 0.05)")  # fmt: skip
-    assert np.all(fine > 1e-11)  # well above rounding, so the ratio means something
-    assert np.all(np.abs(p - order) < 0.4)  # 4.77 .. 5.01 and 4.00 measured
+          f"errors at 1000 s: {coarse[-1]:.1e} m (dt 0.2), {fine[-1]:.1e} m (dt 0.1)")  # fmt: skip
+    assert np.all(fine > 10 * 2e-10)  # a decade above the rounding part: the ratio means something
+    assert np.all(np.abs(p - order) < 0.4)  # 4.88 .. 4.90 and 4.00 .. 4.01 measured
 
 
 # ----------------------------------------------------------------------------- consistency

@@ -25,6 +25,7 @@ import scipy.linalg as sla
 from rvdjax import build, cli, closed_loop, montecarlo
 from rvdjax.config import ConfigError, CriteriaConfig, Scenario
 from rvdjax.core.dynamics import RelativeState, RigidBody
+from rvdjax.studies.dispersion import disperse
 
 TINY = [
     "sim.horizon=2.0",
@@ -161,6 +162,45 @@ def test_draws_follow_their_distributions():
         assert d.disturbance_scale[0] <= ds.min() and ds.max() <= d.disturbance_scale[1]
         np.testing.assert_allclose(np.asarray(dr["twist"]).std(0), d.twist_std, rtol=0.05)
         assert len({x.tobytes() for x in np.asarray(dr["twist"])}) == len(idx)
+
+
+def test_antithetic_draws_mirror_every_draw():
+    """sign = -1 negates the Gaussian draws and the measurement noise's factors and reflects
+    each uniform draw about the middle of its range; sign = +1 is the rollout itself,
+    bitwise."""
+    scn = Scenario.paper().replace(dispersion={"mass_spread": 0.1, "disturbance_phase": (0.5, 2.0)})
+    f = montecarlo.make_draws(scn)
+    keys = jax.vmap(lambda i: montecarlo.rollout_key(5, i))(jnp.arange(64))
+    plain = jax.vmap(f)(keys)
+    plus = jax.vmap(lambda k: f(k, 1.0))(keys)
+    minus = jax.vmap(lambda k: f(k, -1.0))(keys)
+    d, mm = scn.dispersion, scn.mismatch
+    for name in ("pose_xi", "twist", "mass_factor", "disturbance_scale", "disturbance_phase"):
+        np.testing.assert_array_equal(np.asarray(plus[name]), np.asarray(plain[name]))
+    for name in ("pose_xi", "twist"):
+        np.testing.assert_array_equal(np.asarray(minus[name]), -np.asarray(plain[name]))
+    ranges = {
+        "mass_factor": (mm.mass_factor * (1 - d.mass_spread), mm.mass_factor * (1 + d.mass_spread)),
+        "disturbance_scale": d.disturbance_scale,
+        "disturbance_phase": d.disturbance_phase,
+    }
+    for name, (lo, hi) in ranges.items():
+        np.testing.assert_allclose(
+            np.asarray(minus[name]), lo + hi - np.asarray(plain[name]), rtol=1e-15, atol=1e-15
+        )
+    assert np.all(np.asarray(plain["noise_sign"]) == 1) and np.all(
+        np.asarray(minus["noise_sign"]) == -1
+    )
+    sim = build.simulation(scn, warn=False)
+    one = jax.tree.map(lambda x: x[0], minus)
+    mirrored = disperse(sim, one, d)
+    np.testing.assert_array_equal(
+        np.asarray(mirrored.noise.pose_factor), -np.asarray(sim.noise.pose_factor)
+    )
+    same = disperse(sim, jax.tree.map(lambda x: x[0], plain), d)
+    np.testing.assert_array_equal(
+        np.asarray(same.noise.pose_factor), np.asarray(sim.noise.pose_factor)
+    )
 
 
 # ---------------------------------------------------------------------------- sweeps
@@ -541,7 +581,7 @@ def test_four_devices_and_sigkill_resume(run_dir, tmp_path):
     )
     env = {
         **os.environ,
-        "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
+        "XLA_FLAGS": os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4",
         "JAX_PLATFORMS": "cpu",
     }
     proc = subprocess.run(

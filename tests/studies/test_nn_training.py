@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rvdjax.config import Scenario
+from rvdjax.config import ConfigError, Scenario, preset
 from rvdjax.control import smc
 from rvdjax.core import dynamics
 from rvdjax.sim import build
@@ -52,3 +52,14 @@ def test_dataset_reconstruction_and_offline_training_lowers_heldout_loss():
     assert np.isfinite(rep["gain"]["train"]["trained"])
     assert rep["dataset"]["train_samples"] == 12 * 38
     assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(nets))
+
+
+def test_guided_or_delayed_scenarios_are_refused_by_name():
+    """The dataset is built from errors against the fixed D without latency: a guided or a
+    delayed scenario gets a ConfigError naming the key, before any rollout."""
+    with pytest.raises(ConfigError, match="guidance.enabled") as e:
+        nn_training.collect(preset("realistic"), 2, jax.random.key(0))
+    assert e.value.path == "guidance.enabled"
+    with pytest.raises(ConfigError, match="noise.latency_steps") as e:
+        nn_training.train(Scenario.paper().replace(noise={"latency_steps": 1}))
+    assert e.value.path == "noise.latency_steps"

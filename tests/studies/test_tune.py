@@ -23,6 +23,7 @@ from rvdjax.config import ConfigError, Scenario, TuneConfig
 from rvdjax.control import networks
 from rvdjax.control.smc import SMCGains
 from rvdjax.io import checkpoint
+from rvdjax.studies.tune.loop import GradientRun
 
 # 1 s horizon; reaching gains 5 so that the chattering window (after the fixed-time bound,
 # 0.8 s) lies inside it; noise, disturbance and dispersions on (the paper's). Euler steps:
@@ -351,8 +352,49 @@ def test_auto_record_every_and_config_validation():
         Scenario.paper().with_overrides(["tune.population=1"])
     with pytest.raises(ConfigError, match="weight_position >= 0"):
         TuneConfig(weight_position=-1.0)
+    with pytest.raises(ConfigError, match=r"tune.antithetic.*tune.batch = 3 is odd"):
+        Scenario.paper().with_overrides(["tune.batch=3", "tune.antithetic=true"])
+    with pytest.raises(ConfigError, match="accumulate >= 1"):
+        TuneConfig(accumulate=0)
     s = Scenario.paper().with_overrides(["tune.force_limit=inf", "tune.record_every=0"])
     assert Scenario.from_toml(s.to_toml()) == s
+
+
+def test_antithetic_pairs_per_rollout_gradients_and_accumulation():
+    """The gains' gradient function (the compile of the exactness test) on antithetic pairs:
+    sign +1 is the plain rollout, its mirror another rollout; per-rollout gradients average
+    to the batch gradient (vmap of grad against grad of the mean); a step of accumulated
+    antithetic micro-batches takes their mean gradient on the documented rollouts."""
+    problem = tune.make_problem(SCN, "gains")
+    theta = tune.initial_theta(problem)
+    pair, signs = jnp.asarray([0, 0], jnp.int32), np.array([1.0, -1.0])
+    (_, (J, _)), _ = tune.loss_and_grad(theta, problem, KEY, IDX, ONE)
+    (loss2, (J2, _)), g2 = tune.loss_and_grad(theta, problem, KEY, pair, ONE, signs=signs)
+    assert float(J2[0]) == pytest.approx(float(J[0]), rel=1e-14)
+    assert abs(float(J2[1]) - float(J2[0])) > 1e-3 * float(J2[0])  # the mirror is another rollout
+    Jr, gr = tune.rollout_gradients(theta, problem, KEY, pair, signs=signs)
+    np.testing.assert_allclose(np.asarray(Jr), np.asarray(J2), rtol=1e-13)
+    g2f = np.asarray(ravel_pytree(g2)[0])
+    grf = np.stack(
+        [np.asarray(ravel_pytree(jax.tree.map(lambda x, i=i: x[i], gr))[0]) for i in (0, 1)]
+    )
+    np.testing.assert_allclose(grf.mean(0), g2f, rtol=1e-10, atol=1e-12 * np.abs(g2f).max())
+    with pytest.raises(tune.TuneError, match="signs must be 2 values"):
+        tune.loss_and_grad(theta, problem, KEY, pair, ONE, signs=[1.0, 0.5])
+    # one step of 2 accumulated antithetic micro-batches
+    t = SCN.with_overrides(["tune.antithetic=true", "tune.accumulate=2"]).tune
+    run = GradientRun(problem, theta, t)
+    batches = [run.batch_of(n) for n in (0, 1)]
+    assert [b[0].tolist() for b in batches] == [[0, 0], [1, 1]]
+    assert all(b[1].tolist() == [1.0, -1.0] for b in batches)
+    parts = [tune.loss_and_grad(theta, problem, run.key, i, ONE, signs=sg) for i, sg in batches]
+    run.advance()
+    rec = run.history["train"][-1]
+    assert rec["rollouts"] == 4 and run.rollouts_per_unit() == 4
+    J4 = np.concatenate([np.asarray(p[0][1][0]) for p in parts])
+    assert rec["objective"] == pytest.approx(float(J4.mean()), rel=1e-14)
+    gmean = np.mean([np.asarray(ravel_pytree(p[1])[0]) for p in parts], axis=0)
+    assert rec["grad_norm"] == pytest.approx(float(np.linalg.norm(gmean)), rel=1e-12)
 
 
 def test_gradients_through_the_smooth_saturations_match_finite_differences():

@@ -15,6 +15,7 @@ from rvdjax.studies.tune.objective import (
     make_problem,
     objective_terms,
     population_objective,
+    rollout_gradients,
 )
 from rvdjax.studies.tune.params import (
     GAIN_NAMES,
@@ -58,6 +59,7 @@ __all__ = [
     "batch_objective",
     "loss_and_grad",
     "lower_loss_and_grad",
+    "rollout_gradients",
     "population_objective",
     "evaluate",
     "CMAState",

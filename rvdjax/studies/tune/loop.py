@@ -4,8 +4,11 @@ with validation, early stopping, history and the state a checkpoint holds.
 Gradient tuning: Adam with ``clip_by_global_norm`` on the batch objective divided by the
 initial validation objective (scale-free learning rate and clip); a non-finite batch (a
 diverged rollout) skips the step (counted; the run stops after :data:`MAX_NONFINITE` in a
-row). Step ``j`` uses the fresh Monte Carlo rollouts ``j*batch ... (j+1)*batch - 1`` of
-``tune.seed``.
+row). Step ``j`` averages the gradients of the micro-batches ``n = j*accumulate ...
+(j+1)*accumulate - 1`` (``tune.accumulate``, default 1); micro-batch ``n`` is the fresh Monte
+Carlo rollouts ``n*batch ... (n+1)*batch - 1`` of ``tune.seed``, or with ``tune.antithetic``
+the rollouts ``n*batch/2 ... (n+1)*batch/2 - 1`` and their antithetic mirrors
+(``rvdjax.studies.dispersion``).
 
 Baselines (``cmaes`` / ``random``), same objective and seeds, equal rollout budget:
 generation ``g`` scores ``population`` candidates, all on the same ``batch`` rollouts
@@ -193,13 +196,31 @@ class GradientRun(_Common):
         self.restore_common(trees, meta)
         self.opt_state = trees["opt_state"]
 
-    def advance(self) -> str:
+    def rollouts_per_unit(self) -> int:
+        return self.t.batch * self.t.accumulate
+
+    def batch_of(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(indices [B], signs [B])`` of micro-batch ``n`` (module doc)."""
         B = self.t.batch
-        j = self.done
-        idx = jnp.arange(j * B, (j + 1) * B, dtype=jnp.int32)
-        (loss, (J, terms)), g = loss_and_grad(
-            self.theta, self.problem, self.key, idx, jnp.asarray(self.scale)
-        )
+        if not self.t.antithetic:
+            return np.arange(n * B, (n + 1) * B, dtype=np.int32), np.ones(B)
+        half = np.arange(n * B // 2, (n + 1) * B // 2, dtype=np.int32)
+        return np.concatenate([half, half]), np.repeat([1.0, -1.0], B // 2)
+
+    def advance(self) -> str:
+        A = self.t.accumulate
+        parts = []
+        for n in range(self.done * A, (self.done + 1) * A):
+            idx, signs = self.batch_of(n)
+            parts.append(
+                loss_and_grad(
+                    self.theta, self.problem, self.key, idx, jnp.asarray(self.scale), signs=signs
+                )
+            )
+        loss = np.mean([float(p[0][0]) for p in parts])
+        J = np.concatenate([np.asarray(p[0][1][0]) for p in parts])
+        terms = np.concatenate([np.asarray(p[0][1][1]) for p in parts])
+        g = jax.tree.map(lambda *x: sum(x) / A, *(p[1] for p in parts))
         gflat = np.asarray(ravel_pytree(g)[0])
         finite = bool(np.all(np.isfinite(gflat))) and bool(np.isfinite(loss))
         if finite:
@@ -211,11 +232,10 @@ class GradientRun(_Common):
                 self.stopped = True
                 self.stop_reason = f"{MAX_NONFINITE} non-finite batches in a row"
         self.done += 1
-        J = np.asarray(J)
         self.history["train"].append(
             {
                 "step": self.done,
-                "rollouts": self.done * B,
+                "rollouts": self.done * self.rollouts_per_unit(),
                 "objective": float(np.mean(J)),
                 "grad_norm": float(np.linalg.norm(gflat)) if finite else None,
                 "finite": finite,

@@ -59,6 +59,7 @@ __all__ = [
     "batch_objective",
     "loss_and_grad",
     "lower_loss_and_grad",
+    "rollout_gradients",
     "population_objective",
     "evaluate",
 ]
@@ -214,17 +215,20 @@ def objective_terms(
     )
 
 
-def _rollout(problem: Problem, theta, base_key, index):
-    """``(terms [8], trajectory)`` of rollout ``index`` with free parameters ``theta``."""
+def _rollout(problem: Problem, theta, base_key, index, sign=1.0):
+    """``(terms [8], trajectory)`` of rollout ``index`` with free parameters ``theta``
+    (``sign = -1``: its antithetic mirror, ``rvdjax.studies.dispersion``)."""
     sim = eqx.tree_at(lambda s: s.params, problem.sim, controller_params(problem, theta))
     d = problem.scn.dispersion
-    tr, _ = dispersed_rollout(sim, make_draws(problem.scn), d, base_key, index)
+    tr, _ = dispersed_rollout(sim, make_draws(problem.scn), d, base_key, index, sign)
     return objective_terms(tr, sim, problem.limits, problem.crit), tr
 
 
-def batch_objective(problem: Problem, theta, base_key, indices):
-    """Per-rollout objective ``J`` ``[B]`` and terms ``[B, 8]`` of rollouts ``indices``."""
-    terms = jax.vmap(lambda i: _rollout(problem, theta, base_key, i)[0])(indices)
+def batch_objective(problem: Problem, theta, base_key, indices, signs=None):
+    """Per-rollout objective ``J`` ``[B]`` and terms ``[B, 8]`` of rollouts ``indices``
+    (``signs`` ``[B]``: +-1, -1 for an antithetic mirror; default all +1)."""
+    signs = jnp.ones(jnp.shape(indices)) if signs is None else signs
+    terms = jax.vmap(lambda i, sg: _rollout(problem, theta, base_key, i, sg)[0])(indices, signs)
     return terms @ problem.weights, terms
 
 
@@ -240,6 +244,15 @@ def _over_mesh(indices, devs, pad_with_first: bool):
     idx = np.concatenate([idx, more.astype(np.int32)])
     w = np.concatenate([np.full(b, 1.0 / b), np.zeros(pad)])
     return idx, w, batch_shardings(devs)[0]
+
+
+def _signs(signs, indices, size: int, dtype) -> np.ndarray:
+    """``signs`` (default all +1) of ``indices``, padded with +1 to ``size``."""
+    b = np.asarray(indices).size
+    sg = np.ones(b) if signs is None else np.asarray(signs, float).reshape(-1)
+    if sg.shape != (b,) or not np.all(np.abs(sg) == 1.0):
+        raise TuneError(f"signs must be {b} values of +1 or -1 (one per index)")
+    return np.concatenate([sg, np.ones(size - b)]).astype(np.dtype(dtype))
 
 
 def _global(x: np.ndarray, sharding):
@@ -264,16 +277,29 @@ def _mesh_fn(kind: str, devs):
 
     if kind == "grad":
 
-        def local(theta, problem, base_key, scale, indices, w):
+        def local(theta, problem, base_key, scale, indices, w, signs):
             def loss(th):
-                J, terms = batch_objective(problem, th, base_key, indices)
+                J, terms = batch_objective(problem, th, base_key, indices, signs)
                 return jnp.sum(w * J) / scale, (J, terms)
 
             (val, (J, terms)), g = jax.value_and_grad(loss, has_aux=True)(theta)
             val, g = jax.lax.psum((val, g), ax)
             return (val, (gather(J), gather(terms))), g
 
-        specs = (P(), P(), P(), P(), P(ax), P(ax))
+        specs = (P(), P(), P(), P(), P(ax), P(ax), P(ax))
+    elif kind == "rollout_grads":
+
+        def local(theta, problem, base_key, indices, signs):
+            def one(i, sg):
+                def f(th):
+                    terms = _rollout(problem, th, base_key, i, sg)[0]
+                    return terms @ problem.weights
+
+                return jax.value_and_grad(f)(theta)
+
+            return jax.tree.map(gather, jax.vmap(one)(indices, signs))
+
+        specs = (P(), P(), P(), P(ax), P(ax))
     elif kind == "population":
 
         def local(thetas, problem, base_key, indices):
@@ -311,40 +337,60 @@ def _host(tree):
     return jax.device_get(tree)
 
 
-def _grad_call(theta, problem: Problem, base_key, indices, scale, devices):
+def _grad_call(theta, problem: Problem, base_key, indices, scale, devices, signs):
     devs = _devices(devices)
     idx, w, batch = _over_mesh(indices, devs, pad_with_first=True)
+    dtype = np.dtype(problem.weights.dtype)
     args = (
         _host(theta),
         problem,
         base_key,
         jnp.asarray(scale),
         _global(idx, batch),
-        _global(w.astype(np.dtype(problem.weights.dtype)), batch),
+        _global(w.astype(dtype), batch),
+        _global(_signs(signs, indices, idx.size, dtype), batch),
     )
     return _mesh_fn("grad", devs), args
 
 
-def loss_and_grad(theta, problem: Problem, base_key, indices, scale, *, devices=None):
-    """``((mean J / scale, (J [B], terms [B, 8])), grad)`` of the batch ``indices``.
+def loss_and_grad(theta, problem: Problem, base_key, indices, scale, *, signs=None, devices=None):
+    """``((mean J / scale, (J [B], terms [B, 8])), grad)`` of the batch ``indices``
+    (``signs`` ``[B]``: +-1 per rollout, -1 for an antithetic mirror; default all +1).
 
     The batch is split over the mesh of ``devices`` (default ``jax.devices()``: every
     device of every process of a multi-process job) and padded to a multiple of their count
     with zero-weight copies of its first rollout; the loss and gradient are sums over the
     mesh (``psum``), so they are the same, to rounding, for any device or process count.
     """
-    fn, args = _grad_call(theta, problem, base_key, indices, scale, devices)
+    fn, args = _grad_call(theta, problem, base_key, indices, scale, devices, signs)
     (val, (J, terms)), g = fn(*args)
     b = np.asarray(indices).size
     return (val, (J[:b], terms[:b])), g
 
 
-def lower_loss_and_grad(theta, problem: Problem, base_key, indices, scale, *, devices=None):
+def lower_loss_and_grad(
+    theta, problem: Problem, base_key, indices, scale, *, signs=None, devices=None
+):
     """``(lowered, args)``: :func:`loss_and_grad`'s jitted function lowered for these
     arguments (``lowered.compile()(*args)`` runs it; its outputs keep the padding), for
     memory and compile-time studies."""
-    fn, args = _grad_call(theta, problem, base_key, indices, scale, devices)
+    fn, args = _grad_call(theta, problem, base_key, indices, scale, devices, signs)
     return fn.lower(*args), args
+
+
+def rollout_gradients(theta, problem: Problem, base_key, indices, *, signs=None, devices=None):
+    """``(J [B], grads)``: each rollout's objective and its own gradient with respect to
+    ``theta`` (a pytree of ``theta``'s structure with a leading ``[B]`` axis), for studies of
+    the gradient estimator's variance (``experiments/gradient_variance.py``); split over the
+    mesh of ``devices`` as :func:`loss_and_grad`."""
+    devs = _devices(devices)
+    idx, _, batch = _over_mesh(indices, devs, pad_with_first=True)
+    sg = _signs(signs, indices, idx.size, np.dtype(problem.weights.dtype))
+    J, g = _mesh_fn("rollout_grads", devs)(
+        _host(theta), problem, base_key, _global(idx, batch), _global(sg, batch)
+    )
+    b = np.asarray(indices).size
+    return J[:b], jax.tree.map(lambda x: x[:b], g)
 
 
 def population_objective(thetas, problem: Problem, base_key, indices, *, devices=None):

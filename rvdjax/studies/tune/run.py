@@ -119,7 +119,17 @@ FORMAT_VERSION = 2
 #: The ``[tune]`` keys that change the iterates of a run, by method (the others, e.g. the
 #: step budget, the checkpoint interval or the test seed, may differ when a run resumes).
 _RUN_KEYS = {
-    "gradient": ("batch", "clip_norm", "horizon", "record_every", "checkpoint", "seed"),
+    "gradient": (
+        "batch",
+        "antithetic",
+        "accumulate",
+        "clip_norm",
+        "lr_schedule",
+        "horizon",
+        "record_every",
+        "checkpoint",
+        "seed",
+    ),
     "search": (
         "batch",
         "horizon",
@@ -245,10 +255,10 @@ def run(
         what: ``"gains"`` or ``"network"`` (default ``tune.what``); ``nets``: the NN-tuned
             SMC's initial networks (``what = "network"``).
         method: ``"gradient"`` (Adam), ``"cmaes"`` or ``"random"`` (gradient-free, equal
-            rollout budget ``steps * batch``).
+            rollout budget ``steps * batch * accumulate``).
         out: output directory (checkpoints, resume, results); ``None``: in memory only.
         steps: optimizer steps (default ``tune.steps``; the baselines get
-            ``steps // population`` generations).
+            ``steps * accumulate // population`` generations).
         max_steps: stop this session after this many steps / generations (resumable).
     """
     if method not in METHODS:
@@ -280,7 +290,7 @@ def run(
         state = GradientRun(problem, theta0, t)
         units = steps
     else:
-        units = max(1, steps // t.population)
+        units = max(1, steps * t.accumulate // t.population)  # the gradient's rollouts
         state = SearchRun(problem, theta0, t, method)
     templates = state.templates()
     resumed = False
