@@ -51,8 +51,8 @@ def register(sub) -> argparse.ArgumentParser:
         "--steps",
         type=int,
         metavar="N",
-        help="optimizer steps, each on tune.batch fresh rollouts (default: tune.steps, 200 "
-        "for the paper, 6 with --quick)",
+        help="optimizer steps, each on tune.accumulate x tune.batch fresh rollouts (default: "
+        "tune.steps, 200 for the paper, 6 with --quick)",
     )
     p.add_argument(
         "--quick",

@@ -321,7 +321,8 @@ class TuneConfig(Section):
         1,
         "int",
         "",
-        "base seed of the training draws (step j uses rollouts j*batch ... (j+1)*batch-1)",
+        "base seed of the training draws (micro-batch n uses rollouts n*batch ... "
+        "(n+1)*batch-1, or with tune.antithetic n*batch/2 ... and their mirrors)",
         range=Range(lo=0, lo_incl=True),
     )
     validation_seed: int = field(
