@@ -4,11 +4,9 @@ On one held-out Monte Carlo set (``tune.test_seed``, ``--n`` rollouts, >= 1000 i
 the paper scenario's dispersions and noise), compare
 
 1. the default gains (``[controller]``),
-2. the paper's NN-tuned SMC (networks trained offline by ``rvdjax.studies.nn_training``;
-   not on a guided scenario such as ``--preset realistic``: that training learns errors
-   against the fixed docked configuration),
+2. the paper's NN-tuned SMC (networks trained offline by ``rvdjax.studies.nn_training``),
 3. gradient-tuned static gains (``rvdjax.tune``, Adam through whole rollouts),
-4. the gradient-tuned gain network (starting from 2.; not on a guided scenario),
+4. the gradient-tuned gain network (starting from 2.),
 5. the gain network warm-started at 3.: fresh networks (zero output layer, persistence
    estimator, so the online update is 0 too) around the tuned static gains, which it starts
    from exactly, trained by gradient; and, for the same total budget, the static gains of 3.
@@ -182,12 +180,7 @@ def compare(scn: Scenario, out: Path, n: int, chunk: int, skip_network: bool, qu
     rows.append(_row("default gains", base, base, disp, {"training_rollouts": 0}))
 
     nets = None
-    # the paper's NN-SMC is trained offline against the fixed D (rvdjax.studies.nn_training):
-    # on a guided scenario only the warm-started network (from the tuned gains) runs
-    paper_nn = not skip_network and not scn.guidance.enabled
-    if not skip_network and not paper_nn:
-        log("guided scenario: no offline-trained (paper) NN-SMC arms; the warm start only")
-    if paper_nn:
+    if not skip_network:
         from rvdjax import networks, nn_training
 
         path = out / "nn_paper" / "networks.npz"
@@ -213,7 +206,7 @@ def compare(scn: Scenario, out: Path, n: int, chunk: int, skip_network: bool, qu
         )
 
     runs = [("gradient-tuned gains", "gains", "gradient", "gains_gradient")]
-    if paper_nn:
+    if not skip_network:
         runs.append(("gradient-tuned gain network", "network", "gradient", "network_gradient"))
     runs.append((f"{t.baseline} (gradient-free) gains", "gains", t.baseline, f"gains_{t.baseline}"))
     for label, what, method, sub in runs:

@@ -5,7 +5,10 @@ The networks themselves are ``rvdjax.control.networks``. As the paper does, they
 from conventional fixed-time SMC rollouts in two scenarios (A = the scenario's ``[initial]``,
 B = the ``nn.scenario_b_*`` keys), noise on, each rollout with constant gains
 ``ks0 * gain_spread^U(-1, 1)`` per axis (the variation lets the estimator and critic see the
-effect of the gains); held-out rollouts use other seeds (:func:`train`):
+effect of the gains); held-out rollouts use other seeds (:func:`train`). The samples are
+the errors the controller itself used (:func:`tick_errors`): on a guided scenario (the
+flight-like preset) those against the moving reference ``D(t)``, which the NN-SMC's networks
+see there too, and with the measurement latency's delay:
 
 1. estimator: Adam on ``mean ||E(x(t)) - n(rho(t+1))||^2`` (measured targets);
 2. critic: Adam on the mean squared TD error ``mean (R(t) + g V(x(t)) - V(x(t-1)))^2``
@@ -32,6 +35,7 @@ import optax
 from jaxtyping import Array
 
 from rvdjax.config import ConfigError, Scenario
+from rvdjax.control.base import Measurement
 from rvdjax.control.networks import (
     Networks,
     Scales,
@@ -55,6 +59,7 @@ from rvdjax.sim import build, closed_loop
 
 __all__ = [
     "scenario_b",
+    "tick_errors",
     "Dataset",
     "collect",
     "samples",
@@ -82,12 +87,13 @@ def scenario_b(scn: Scenario) -> Scenario:
 class Dataset(NamedTuple):
     """Conventional-SMC rollouts sampled at the network ticks (``[R, T, ...]``, ``T`` ticks).
 
-    ``rho``: measured error twist (reconstructed exactly from the rollout's noise key);
-    ``rho_true``; ``sigma``: the true relative twist; ``s``: the controller's (measured)
-    sliding variable; ``accel`` ``[R, T, P, 6]``: the commanded accelerations
-    ``I_c^-1 phi_c`` of the ``P`` control periods from each tick; ``ks1, ks2`` ``[R, 6]``:
-    the rollout's constant gains; ``scenario`` ``[R]``: 0 = A, 1 = B; ``l1, l2``: exponents;
-    ``t`` ``[T]``: tick times (s).
+    ``rho``: the error twist the controller used (:func:`tick_errors`: measured, reconstructed
+    exactly from the rollout's noise key, the latency's delay included; against ``D(t)`` when
+    guided); ``rho_true``: the same error of the true state; ``sigma``: the true relative
+    twist; ``s``: the controller's (measured) sliding variable; ``accel`` ``[R, T, P, 6]``:
+    the commanded accelerations ``I_c^-1 phi_c`` of the ``P`` control periods from each
+    tick; ``ks1, ks2`` ``[R, 6]``: the rollout's constant gains; ``scenario`` ``[R]``: 0 = A,
+    1 = B; ``l1, l2``: exponents; ``t`` ``[T]``: tick times (s).
     """
 
     rho: np.ndarray
@@ -110,17 +116,38 @@ class Dataset(NamedTuple):
 _PER_ROLLOUT = ("rho", "rho_true", "sigma", "s", "accel", "ks1", "ks2", "scenario")
 
 
-def _measured_rho(rho_true, sim: closed_loop.Simulation, key, k, t):
-    """The controller's measured ``rho`` at sample ``k``: ``closed_loop.measure`` applied to a
-    state whose error twist is ``rho_true`` (same key schedule ``fold_in(key, k)``)."""
-    E = lie.exp(rho_true)
-    D = sim.D
-    h = D @ E
-    rel = RelativeState(h[:3, :3], h[:3, 3], jnp.zeros(6, rho_true.dtype))
-    m = closed_loop.measure(
-        PlantState(sim.x0.target, rel), D, sim.noise, jax.random.fold_in(key, k), t
-    )
-    return m.rho
+def tick_errors(sim: closed_loop.Simulation, tr: closed_loop.Trajectory, key, idx):
+    """What the controller of ``sim`` saw at samples ``idx`` of its rollout ``tr`` (recorded
+    every period, noise key ``key``): ``(rho, sigma, rho_true)`` ``[len(idx), 6]``.
+
+    ``rho``, ``sigma``: the errors its law used (``Controller.errors``: against ``D``, or
+    against ``D(t)`` of the transfer planned at the first sample when guided) of the
+    measurement it used, ``closed_loop.measure`` of the true state ``latency`` samples
+    earlier (the first one before that), with the rollout's key schedule ``fold_in(key, k)``;
+    ``rho_true``: the same errors of the true state at the sample. So ``sliding_surface(rho,
+    sigma)`` is the controller's own ``s`` (tested)."""
+    ctrl, params = sim.controller, sim.params
+    dtype = tr.rho.dtype
+
+    def state(k):
+        h = sim.D @ lie.exp(tr.rho[k])
+        return PlantState(sim.x0.target, RelativeState(h[:3, :3], h[:3, 3], tr.sigma[k]))
+
+    def measured(k):
+        k_key = jax.random.fold_in(key, k)
+        return closed_loop.measure(state(k), sim.D, sim.noise, k_key, tr.t[k])
+
+    plan = None
+    if getattr(ctrl, "guided", False):
+        plan = ctrl.plan(measured(0), ctrl.init(params, dtype), params)
+
+    def one(k):
+        rho, sigma, _ = ctrl.errors(measured(jnp.maximum(k - sim.noise.latency, 0)), params, plan)
+        x = state(k)
+        truth = Measurement(tr.t[k], tr.rho[k], x.rel, x.target)
+        return rho, sigma, ctrl.errors(truth, params, plan)[0]
+
+    return jax.vmap(one)(idx)
 
 
 def _collect_one(sim: closed_loop.Simulation, period: int, rel0, ks1, ks2, key):
@@ -130,9 +157,8 @@ def _collect_one(sim: closed_loop.Simulation, period: int, rel0, ks1, ks2, key):
     params = eqx.tree_at(lambda p: (p.gains.ks1, p.gains.ks2), sim.params, (ks1, ks2))
     s_i = eqx.tree_at(lambda s: (s.x0.rel, s.params), sim, (rel0, params))
     tr = closed_loop.simulate(s_i, key)
-    rho_true = tr.rho[idx]
+    rho_m, _, rho_true = tick_errors(s_i, tr, key, idx)
     t = tr.t[idx]
-    rho_m = jax.vmap(lambda r, k, tt: _measured_rho(r, s_i, key, k, tt))(rho_true, idx, t)
     wrench = jnp.concatenate([tr.torque, tr.force], axis=-1)[: n_ticks * period]
     body = sim.params.model.chaser  # the controller's nominal chaser: a_c = I_c^-1 phi_c
     acc = jnp.concatenate(
@@ -152,14 +178,6 @@ def collect(scn: Scenario, n_per_scenario: int, key, *, scenarios=("A", "B")) ->
     ``n_per_scenario`` rollouts each, noise as in ``scn``; rollout ``i`` has gains
     ``ks0 * gain_spread^U(-1, 1)`` per axis and noise key from ``key``. One jitted call.
     """
-    if scn.guidance.enabled or scn.noise.latency_steps:
-        raise ConfigError(
-            "offline training of the NN-SMC's networks learns from errors against the fixed "
-            "docked configuration D without measurement latency: it takes guidance.enabled "
-            "= false and noise.latency_steps = 0 (for a guided scenario, start the gain "
-            "network from the tuned gains instead: rvdjax tune --what network --nets fresh)",
-            "guidance.enabled" if scn.guidance.enabled else "noise.latency_steps",
-        )
     cfg = scn.nn
     P = cfg.period_steps
     dtype = build.resolve_dtype(scn.sim.dtype)
@@ -500,8 +518,15 @@ def gradient_agreement(
     state, mean over ``n_noise`` noise realisations). Returns, for all ticks, the transient
     ``t < 2 s`` and ``t >= 4 s``: the share of the 12 components with the same sign, the
     median cosine similarity per tick, the per-component correlation and both gradients'
-    median magnitudes.
+    median magnitudes. Unguided, undelayed scenarios only (it restarts the plant from states
+    rebuilt from the errors against ``D``).
     """
+    if scn.guidance.enabled or scn.noise.latency_steps:
+        raise ConfigError(
+            "gradient_agreement rebuilds states from the errors against the fixed docked "
+            "configuration D: it takes guidance.enabled = false and noise.latency_steps = 0",
+            "guidance.enabled" if scn.guidance.enabled else "noise.latency_steps",
+        )
     P = scn.nn.period_steps
     scn1 = scn.with_overrides(["nn.gain_spread=1.0"])
     ds = collect(scn1, n_rollouts, jax.random.key(seed), scenarios=("A",))

@@ -5,10 +5,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rvdjax.config import ConfigError, Scenario, preset
+from rvdjax.config import Scenario, preset
 from rvdjax.control import smc
 from rvdjax.core import dynamics
-from rvdjax.sim import build
+from rvdjax.sim import build, closed_loop
 from rvdjax.studies import nn_training
 
 SCN = Scenario.paper()
@@ -54,12 +54,20 @@ def test_dataset_reconstruction_and_offline_training_lowers_heldout_loss():
     assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(nets))
 
 
-def test_guided_or_delayed_scenarios_are_refused_by_name():
-    """The dataset is built from errors against the fixed D without latency: a guided or a
-    delayed scenario gets a ConfigError naming the key, before any rollout."""
-    with pytest.raises(ConfigError, match="guidance.enabled") as e:
-        nn_training.collect(preset("realistic"), 2, jax.random.key(0))
-    assert e.value.path == "guidance.enabled"
-    with pytest.raises(ConfigError, match="noise.latency_steps") as e:
-        nn_training.train(Scenario.paper().replace(noise={"latency_steps": 1}))
-    assert e.value.path == "noise.latency_steps"
+def test_the_dataset_sees_what_the_guided_delayed_controller_saw():
+    """On the flight-like preset (guidance, 0.1 s latency, pose and twist noise): the errors
+    the dataset reconstructs give back the controller's own s at every sample (the errors
+    of the measurement one period old, against D(t) of the plan made from the first
+    measurement); a short collect runs on it."""
+    scn = preset("realistic").replace(sim={"horizon": 6.0, "save_every": 1, "solver": "euler"})
+    assert scn.guidance.enabled and scn.noise.latency_steps == 1 and scn.noise.twist
+    sim = build.simulation(scn, warn=False)
+    key = jax.random.key(4)
+    tr = jax.jit(closed_loop.simulate)(sim, key)
+    idx = jnp.arange(sim.n_steps)
+    rho, sigma, rho_true = jax.jit(nn_training.tick_errors)(sim, tr, key, idx)
+    s = smc.sliding_surface(rho, sigma, sim.params.gains)
+    np.testing.assert_allclose(s, tr.s, rtol=1e-9, atol=1e-9)
+    assert np.max(np.abs(np.asarray(rho_true - tr.rho))) > 1.0  # D(t) is not D
+    ds = nn_training.collect(scn, 2, jax.random.key(1))
+    assert ds.rho.shape == (4, 6, 6) and np.all(np.isfinite(ds.rho))
