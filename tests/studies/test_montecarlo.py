@@ -499,7 +499,7 @@ def test_resume_after_interrupt_and_temp_files_are_never_read(run_dir, tmp_path,
         assert _sha(out / name) == _sha(ref / name), name
 
 
-def test_other_configuration_in_existing_directory_is_an_error(run_dir, tmp_path):
+def test_other_configuration_in_existing_directory_is_an_error(run_dir, tmp_path, monkeypatch):
     out, _ = run_dir
     before = _tree_digest(out)
     cases = [
@@ -515,6 +515,11 @@ def test_other_configuration_in_existing_directory_is_an_error(run_dir, tmp_path
     with pytest.raises(montecarlo.MonteCarloError, match="extended .a larger n., not shortened"):
         montecarlo.run_montecarlo(SCN, N - 1, seed=SEED, chunk_size=CS, out=out, quiet=True)
     assert _tree_digest(out) == before
+    # the hash is of the values: reworded documentation (the TOML's comments) still resumes
+    toml = Scenario.to_toml
+    monkeypatch.setattr(Scenario, "to_toml", lambda self: "# reworded\n" + toml(self))
+    montecarlo.run_montecarlo(SCN, N, seed=SEED, chunk_size=CS, out=out, quiet=True)
+    monkeypatch.undo()
     (tmp_path / "foreign").mkdir()
     (tmp_path / "foreign" / "data.txt").write_text("keep me")
     with pytest.raises(montecarlo.MonteCarloError, match="not empty and has no manifest"):

@@ -112,7 +112,7 @@ def test_network_gradient_matches_central_differences():
         assert abs(fd - gf[i]) < 1e-4 * abs(fd), (i, fd, gf[i])
 
 
-def test_gradient_is_exact_and_tuning_steps_are_finite_and_resumable(tmp_path):
+def test_gradient_is_exact_and_tuning_steps_are_finite_and_resumable(tmp_path, monkeypatch):
     """One test for the two uses of the gains' gradient (its compile is the dominant cost,
     and a test is never split between pytest-xdist workers).
 
@@ -157,7 +157,11 @@ def test_gradient_is_exact_and_tuning_steps_are_finite_and_resumable(tmp_path):
     # interrupted after 2 steps, then resumed with the same arguments
     part = tune.run(SCN, out=tmp_path / "b", max_steps=2, progress=False, quiet=True)
     assert part.metrics["done"] == 2 and not part.metrics["finished"]
+    # the fingerprint is of the values: reworded documentation (TOML comments) still resumes
+    toml = Scenario.to_toml
+    monkeypatch.setattr(Scenario, "to_toml", lambda self: "# reworded\n" + toml(self))
     resumed = tune.run(SCN, out=tmp_path / "b", progress=False, quiet=True)
+    monkeypatch.undo()
     assert resumed.metrics["resumed"] and resumed.metrics["done"] == 4
     a, meta_a = _checkpoint_arrays(tmp_path / "a" / "checkpoint.npz")
     b, meta_b = _checkpoint_arrays(tmp_path / "b" / "checkpoint.npz")

@@ -2,7 +2,7 @@
 
 Layout of ``out/``: ``chunk_NNNNN.npz`` per chunk (``rvdjax.io.checkpoint``: per-rollout
 arrays in rollout order, the config hash and chunk bounds in the header), each written
-atomically; ``manifest.json`` (config hash = sha256 of the resolved scenario TOML, ``n``,
+atomically; ``manifest.json`` (config hash = sha256 of the resolved scenario's values, ``n``,
 ``seed``, chunk size, controller name and its :func:`fingerprint`; the chunk list,
 their sha256 and the status) and ``scenario.toml``. Once complete: ``results.npz``,
 ``envelope.npz``, ``summary.json`` and the plots. A directory made with another configuration
@@ -67,10 +67,11 @@ def fingerprint(controller, params) -> str:
 
 
 def sweep_hash(scn: Scenario, seed: int, chunk_size: int, name: str, fp: str) -> str:
-    """sha256 of the resolved scenario TOML, the sweep's arguments, the controller's name and
-    its :func:`fingerprint` ``fp``. Not of ``n``: a sweep is extended by a larger ``n``."""
+    """sha256 of the resolved scenario's values (``to_dict``: not its TOML, whose comments
+    change with the documentation), the sweep's arguments, the controller's name and its
+    :func:`fingerprint` ``fp``. Not of ``n``: a sweep is extended by a larger ``n``."""
     h = hashlib.sha256()
-    h.update(scn.to_toml().encode("utf-8"))
+    h.update(json.dumps(scn.to_dict(), sort_keys=True).encode("utf-8"))
     h.update(b"\0")
     args = {
         "format": FORMAT,

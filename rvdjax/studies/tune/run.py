@@ -169,7 +169,8 @@ def _fingerprint(problem: Problem, scn: Scenario, method: str, theta0) -> str:
     keys = _RUN_KEYS["gradient" if method == "gradient" else "search"] + _VALIDATION_KEYS
     if method == "gradient":
         keys += ("learning_rate",) if problem.what == "gains" else ("network_learning_rate",)
-    h = hashlib.sha256(base.to_toml().encode("utf-8"))
+    # the values, not the TOML: its comments change with the documentation
+    h = hashlib.sha256(json.dumps(base.to_dict(), sort_keys=True).encode("utf-8"))
     h.update(json.dumps({k: getattr(t, k) for k in keys}, sort_keys=True).encode("utf-8"))
     h.update(f"{FORMAT}:{FORMAT_VERSION}:{problem.what}:{method};".encode())
     return checkpoint.digest((theta0, problem.sim.params), h).hexdigest()
