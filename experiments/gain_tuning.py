@@ -102,6 +102,16 @@ def _row(name, res, base, disp, extra):
     return row
 
 
+def _logger(quiet: bool):
+    """``log(msg)``: the experiment's progress line on stderr, unless ``quiet``."""
+
+    def log(msg):
+        if not quiet:
+            print(f"gain_tuning: {msg}", file=sys.stderr, flush=True)
+
+    return log
+
+
 def _fmt(x, p=4):
     return "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.{p}g}"
 
@@ -169,9 +179,7 @@ def compare(scn: Scenario, out: Path, n: int, chunk: int, skip_network: bool, qu
     rows, curves, hlines = [], {}, {}
     t = scn.tune
 
-    def log(msg):
-        if not quiet:
-            print(f"gain_tuning: {msg}", file=sys.stderr, flush=True)
+    log = _logger(quiet)
 
     base_problem = tune.make_problem(scn, "gains")
     theta0 = tune.initial_theta(base_problem)
@@ -276,9 +284,7 @@ def warm_start_seeds(scn: Scenario, out: Path, n: int, chunk: int, seeds: int, q
     network's paired change against the better continuation, then mean +- standard error
     across seeds (the spread of one optimisation path, which a test set's s.e. leaves out)."""
 
-    def log(msg):
-        if not quiet:
-            print(f"gain_tuning: {msg}", file=sys.stderr, flush=True)
+    log = _logger(quiet)
 
     r = tune.run(scn, what="gains", out=out / "gains_gradient", quiet=quiet)
     spent = r.metrics["training_rollouts"]
@@ -474,13 +480,14 @@ def gradient_variance(scn: Scenario, n: int, quiet: bool, what="gains", nets=Non
         "objective_pair_correlation": float(np.corrcoef(J[:n], J[n:])[0, 1]),
         "draws_in_sample_r2": r2,
         "grad_norm_of_mean": float(np.linalg.norm(mean)),
+        "snr_batch": t.batch,
         "wall_s": wall,
     }
     for name, v in per_rollout.items():
         rec[f"{name}_trace_per_rollout"] = float(v.sum())
         rec[f"{name}_variance_ratio"] = float(v.sum() / v_plain.sum())
         rec[f"{name}_variance_ratio_median_coordinate"] = float(np.median(v[live] / v_plain[live]))
-        rec[f"{name}_snr_batch_{t.batch}"] = float(
+        rec[f"{name}_snr"] = float(  # of a batch-`snr_batch` gradient
             np.linalg.norm(mean) / math.sqrt(v.sum() / t.batch)
         )
     if not quiet:
@@ -561,6 +568,21 @@ def _variance_arms_markdown(rows, n) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _warm_seeds_markdown(ws) -> str:
+    names = list(ws["per_seed"][0]["objectives"])
+    lines = [
+        "| seed | " + " | ".join(names) + " | network change |",
+        "| --- " * (len(names) + 2) + "|",
+    ]
+    for x in ws["per_seed"]:
+        c = x["network_change_vs_better_continuation"]
+        vals = " | ".join(_fmt(v) for v in x["objectives"].values())
+        lines.append(f"| {x['seed']} | {vals} | {_fmt(c['mean'])} +- {_fmt(c['stderr'], 2)} |")
+    c = ws["network_change_across_seeds"]
+    lines += ["", f"Across seeds: {_fmt(c['mean'])} +- {_fmt(c['stderr'], 2)}."]
+    return "\n".join(lines) + "\n"
+
+
 def _variance_markdown(recs) -> str:
     lines = [
         "| parameters | estimator | variance per rollout (ratio to plain, trace) | "
@@ -568,13 +590,11 @@ def _variance_markdown(recs) -> str:
         "| --- | --- | ---: | ---: | ---: |",
     ]
     for r in recs:
-        snr_key = next(k for k in r if k.startswith("plain_snr_batch_"))
-        b = snr_key.rsplit("_", 1)[1]
         for name in ("plain", "antithetic", "control_variate", "antithetic_and_control_variate"):
             lines.append(
                 f"| {r['what']} | {name.replace('_', ' ')} | {r[f'{name}_variance_ratio']:.3f} | "
                 f"{r[f'{name}_variance_ratio_median_coordinate']:.3f} | "
-                f"{r[f'{name}_snr_batch_{b}']:.2f} |"
+                f"{r[f'{name}_snr']:.2f} (batch {r['snr_batch']}) |"
             )
     return "\n".join(lines) + "\n"
 
@@ -688,16 +708,8 @@ def main(argv=None) -> int:
     if args.warm_seeds:
         ws = warm_start_seeds(scn, out, n, args.chunk, args.warm_seeds, args.quiet)
         results["warm_start_seeds"] = ws
-        lines = ["| seed | " + " | ".join(ws["per_seed"][0]["objectives"]) + " | network change |"]
-        lines.append("| --- " * (len(ws["per_seed"][0]["objectives"]) + 2) + "|")
-        for x in ws["per_seed"]:
-            c = x["network_change_vs_better_continuation"]
-            vals = " | ".join(_fmt(v) for v in x["objectives"].values())
-            lines.append(f"| {x['seed']} | {vals} | {_fmt(c['mean'])} +- {_fmt(c['stderr'], 2)} |")
-        c = ws["network_change_across_seeds"]
-        lines += ["", f"Across seeds: {_fmt(c['mean'])} +- {_fmt(c['stderr'], 2)}."]
-        (out / "warm_seeds.md").write_text("\n".join(lines) + "\n")
-        print("\n".join(lines))
+        (out / "warm_seeds.md").write_text(_warm_seeds_markdown(ws))
+        print(_warm_seeds_markdown(ws))
     if args.variance_arms:
         rows = variance_arms(scn, out, n, args.chunk, args.variance_arms, args.quiet)
         results["variance_arms"] = rows

@@ -117,7 +117,7 @@ _PER_ROLLOUT = ("rho", "rho_true", "sigma", "s", "accel", "ks1", "ks2", "scenari
 
 
 def tick_errors(sim: closed_loop.Simulation, tr: closed_loop.Trajectory, key, idx):
-    """What the controller of ``sim`` saw at samples ``idx`` of its rollout ``tr`` (recorded
+    """What the ``FixedTimeSMC`` of ``sim`` saw at samples ``idx`` of its rollout ``tr`` (recorded
     every period, noise key ``key``): ``(rho, sigma, rho_true)`` ``[len(idx), 6]``.
 
     ``rho``, ``sigma``: the errors its law used (``Controller.errors``: against ``D``, or
@@ -137,9 +137,7 @@ def tick_errors(sim: closed_loop.Simulation, tr: closed_loop.Trajectory, key, id
         k_key = jax.random.fold_in(key, k)
         return closed_loop.measure(state(k), sim.D, sim.noise, k_key, tr.t[k])
 
-    plan = None
-    if getattr(ctrl, "guided", False):
-        plan = ctrl.plan(measured(0), ctrl.init(params, dtype), params)
+    plan = ctrl.plan(measured(0), ctrl.init(params, dtype), params) if ctrl.guided else None
 
     def one(k):
         rho, sigma, _ = ctrl.errors(measured(jnp.maximum(k - sim.noise.latency, 0)), params, plan)

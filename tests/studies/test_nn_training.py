@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rvdjax.config import Scenario, preset
+from rvdjax.config import ConfigError, Scenario, preset
 from rvdjax.control import smc
 from rvdjax.core import dynamics
 from rvdjax.sim import build, closed_loop
@@ -71,3 +71,7 @@ def test_the_dataset_sees_what_the_guided_delayed_controller_saw():
     assert np.max(np.abs(np.asarray(rho_true - tr.rho))) > 1.0  # D(t) is not D
     ds = nn_training.collect(scn, 2, jax.random.key(1))
     assert ds.rho.shape == (4, 6, 6) and np.all(np.isfinite(ds.rho))
+    # the diagnostic restarts the plant from states rebuilt against D: refused here, by name
+    with pytest.raises(ConfigError, match="guidance.enabled") as e:
+        nn_training.gradient_agreement(scn, None)
+    assert e.value.path == "guidance.enabled"
