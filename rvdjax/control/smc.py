@@ -72,6 +72,7 @@ from rvdjax.control.guidance import Guidance, Plan, make_plan, reference
 from rvdjax.core import lie
 from rvdjax.core.actuators import saturate
 from rvdjax.core.dynamics import PlantParams, RigidBody, relative_drift
+from rvdjax.core.numerics import nonneg_pow
 
 __all__ = [
     "sig",
@@ -97,7 +98,7 @@ def sig(x: Float[ArrayLike, "..."], l: Real[ArrayLike, "..."]) -> Float[Array, "
     Gradient-safe: the derivative ``l |x|^(l-1)`` is capped at ``|x| = eps^(3/4)`` of the
     dtype (it is infinite at 0 for ``l < 1``), and ``d/dl = sig^l(x) log|x|`` is 0 at 0.
     """
-    return jnp.sign(x) * jnp.abs(x) ** l
+    return jnp.sign(x) * nonneg_pow(jnp.abs(x), l)
 
 
 @sig.defjvp
@@ -107,15 +108,15 @@ def _sig_jvp(primals, tangents):
     ax = jnp.abs(x)
     floor = jnp.asarray(jnp.finfo(jnp.result_type(x)).eps ** 0.75, ax.dtype)
     a_safe = jnp.maximum(ax, floor)
-    y = jnp.sign(x) * ax**l
-    dy = l * a_safe ** (l - 1) * dx
+    y = jnp.sign(x) * nonneg_pow(ax, l)
+    dy = l * nonneg_pow(a_safe, l - 1) * dx
     dy = dy + y * jnp.log(a_safe) * dl
     return y, dy
 
 
 def _smooth_abs_pow(x, p, eps):
     """``(x^2 + eps^2)^(p/2)``: ``|x|^p`` made smooth and finite at 0 (equations.md C7)."""
-    return (x * x + eps * eps) ** (0.5 * p)
+    return nonneg_pow(x * x + eps * eps, 0.5 * p)
 
 
 # --------------------------------------------------------------------------- pytrees
@@ -212,7 +213,7 @@ def sampled_stability_margin(
     l2: Real[ArrayLike, ""],
 ) -> Float[Array, "... 6"]:
     """``dt ks2 |s|^(l2-1)``: the discrete reaching law diverges where this exceeds 2."""
-    return dt * ks2 * jnp.abs(s) ** (l2 - 1.0)
+    return dt * ks2 * nonneg_pow(jnp.abs(s), l2 - 1.0)
 
 
 def _blockdiag_apply(body, x):

@@ -63,7 +63,9 @@ def soft_clip(u: Float[ArrayLike, "..."], limit: Real[ArrayLike, "..."]) -> Floa
     big = jnp.abs(r) > _R_CAP
     rc = jnp.clip(r, -_R_CAP, _R_CAP)
     r4 = (rc * rc) * (rc * rc)
-    return u * jnp.where(big, rc / jnp.where(big, r, 1.0), 1.0) / (1.0 + r4 * r4) ** (1.0 / 8)
+    # The eighth root as three square roots: XLA's CPU backend vectorises sqrt, not pow.
+    root8 = jnp.sqrt(jnp.sqrt(jnp.sqrt(1.0 + r4 * r4)))
+    return u * jnp.where(big, rc / jnp.where(big, r, 1.0), 1.0) / root8
 
 
 def saturate(

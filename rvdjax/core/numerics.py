@@ -8,7 +8,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-__all__ = ["float_dtype", "safe_sqrt", "safe_norm"]
+__all__ = ["float_dtype", "safe_sqrt", "safe_norm", "nonneg_pow"]
 
 
 def float_dtype(*xs) -> jnp.dtype:
@@ -33,3 +33,22 @@ def safe_norm(x: Float[ArrayLike, "... n"], axis: int = -1) -> Float[Array, "...
     """Euclidean norm over ``axis``, gradient-safe at 0 (:func:`safe_sqrt`)."""
     x = jnp.asarray(x)
     return safe_sqrt(jnp.sum(x * x, axis=axis))
+
+
+def nonneg_pow(a: Float[ArrayLike, "..."], p: Float[ArrayLike, "..."]) -> Float[Array, "..."]:
+    """``a ** p`` for ``a >= 0``, as ``exp(p log a)``; at ``a = 0`` what ``a ** p`` gives
+    there (0 for ``p > 0``, 1 for ``p = 0``, inf for ``p < 0``).
+
+    Why not ``a ** p``: XLA's CPU backend emits a float ``pow`` as a scalar libm call per
+    element, and ``exp``, ``log`` as vectorised polynomials (float32, 2048-element arrays:
+    2.9 ns against 0.85 ns per element). The controller takes 36 powers per control period,
+    and XLA shares ``log a`` between ``a ** l1`` and ``a ** l2``. The values agree with ``a ** p``
+    to a few ulp times ``|p log a|``. Gradient-safe by a double ``where``: the derivative at
+    ``a = 0`` is 0 (not ``0 * inf``), in ``a`` and in ``p``.
+    """
+    a = jnp.asarray(a)
+    p = jnp.asarray(p, float_dtype(a, p))
+    pos = a > 0
+    y = jnp.exp(p * jnp.log(jnp.where(pos, a, 1.0)))
+    at_zero = jnp.where(p > 0, 0.0, jnp.where(p == 0, 1.0, jnp.inf)).astype(y.dtype)
+    return jnp.where(pos, y, at_zero)

@@ -43,7 +43,11 @@ def test_sig_values(dtype, l):
     xr, lr = np.asarray(x, dtype).astype(float), float(np.asarray(l, dtype))  # rounded inputs
     want = np.sign(xr) * np.abs(xr) ** lr
     assert got.dtype == dtype
-    np.testing.assert_allclose(got, want, rtol=4 * float(jnp.finfo(dtype).eps), atol=0)
+    # exp(l log|x|) (numerics.nonneg_pow): rounding of log|x| grows with |l log|x||.
+    with np.errstate(divide="ignore"):
+        scale = 1.0 + np.abs(lr * np.log(np.abs(xr)))
+    tol = 4 * float(jnp.finfo(dtype).eps) * np.where(xr == 0, 1.0, scale)
+    np.testing.assert_array_less(np.abs(got - want), tol * np.abs(want) + (want == 0))
     assert got[4] == 0.0  # sig^l(0) = 0 exactly (odd function)
 
 
