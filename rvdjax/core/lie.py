@@ -30,6 +30,8 @@ from collections.abc import Callable, Sequence
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from rvdjax.core import numerics
+
 __all__ = [
     "so3_hat",
     "so3_vee",
@@ -135,27 +137,27 @@ _D_SERIES = [_BERNOULLI[n - 1] / _F(2 * n) for n in range(1, 6)]
 
 
 def _coef_a(t2):
-    return _coefficient(t2, lambda t: jnp.sin(t) / t, _A_SERIES, 1 / _F(11), 0)
+    return _coefficient(t2, lambda t: numerics.sin(t) / t, _A_SERIES, 1 / _F(11), 0)
 
 
 def _coef_b(t2):
-    return _coefficient(t2, lambda t: (1 - jnp.cos(t)) / t**2, _B_SERIES, 1 / _F(12), 2)
+    return _coefficient(t2, lambda t: (1 - numerics.cos(t)) / t**2, _B_SERIES, 1 / _F(12), 2)
 
 
 def _coef_c(t2):
-    return _coefficient(t2, lambda t: (t - jnp.sin(t)) / t**3, _C_SERIES, 1 / _F(13), 3)
+    return _coefficient(t2, lambda t: (t - numerics.sin(t)) / t**3, _C_SERIES, 1 / _F(13), 3)
 
 
 def _coef_c2(t2):
     return _coefficient(
-        t2, lambda t: (t**2 + 2 * jnp.cos(t) - 2) / (2 * t**4), _C2_SERIES, 1 / _F(14), 4
+        t2, lambda t: (t**2 + 2 * numerics.cos(t) - 2) / (2 * t**4), _C2_SERIES, 1 / _F(14), 4
     )
 
 
 def _coef_c3(t2):
     return _coefficient(
         t2,
-        lambda t: (2 * t - 3 * jnp.sin(t) + t * jnp.cos(t)) / (2 * t**5),
+        lambda t: (2 * t - 3 * numerics.sin(t) + t * numerics.cos(t)) / (2 * t**5),
         _C3_SERIES,
         6 / _F(15),
         5,
@@ -166,7 +168,7 @@ def _coef_d(t2):
     # (1 - (t/2) cot(t/2)) / t^2; finite up to (not at) t = 2 pi, 1/pi^2 at t = pi.
     def closed(t):
         h = 0.5 * t
-        return (1 - h * jnp.cos(h) / jnp.sin(h)) / t**2
+        return (1 - h * numerics.cos(h) / numerics.sin(h)) / t**2
 
     return _coefficient(t2, closed, _D_SERIES, _BERNOULLI[5] / _F(12), 2)
 
@@ -244,7 +246,7 @@ def so3_log(R: Float[Array, "... 3 3"]) -> Float[Array, "... 3"]:
     small = s2 < s_switch2
     s_safe = jnp.sqrt(jnp.where(small, jnp.ones_like(s2), s2))
     c_safe = jnp.where(small, jnp.ones_like(c), c)
-    ratio = jnp.where(small, _series(s2, asin_series), jnp.arctan2(s_safe, c_safe) / s_safe)
+    ratio = jnp.where(small, _series(s2, asin_series), numerics.atan2(s_safe, c_safe) / s_safe)
     phi_regular = ratio[..., None] * u
 
     # Near pi: axis from the symmetric part (largest column of B = (1 - c) n n^T).
@@ -262,7 +264,7 @@ def so3_log(R: Float[Array, "... 3 3"]) -> Float[Array, "... 3"]:
     one = jnp.ones((), dtype)
     sign = jnp.where(jnp.sum(n * u, axis=-1) < 0, -one, one)
     s_pi = jnp.sqrt(jnp.where(near_pi, s2, jnp.ones_like(s2)))
-    theta_pi = jnp.arctan2(s_pi, c_pi)
+    theta_pi = numerics.atan2(s_pi, c_pi)
     phi_pi = (sign * theta_pi)[..., None] * n
 
     return jnp.where(near_pi[..., None], phi_pi, phi_regular)

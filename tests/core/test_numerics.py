@@ -1,13 +1,13 @@
-"""Tests of rvdjax.core.numerics: ``nonneg_pow`` against NumPy's ``power`` (float64 oracle) in
-both dtypes, its values at 0, and its gradients against the analytic ``p a^(p-1)`` and
-``a^p log a`` (finite, 0 at ``a = 0``)."""
+"""Tests of rvdjax.core.numerics against NumPy's float64 functions (the oracle): ``nonneg_pow``
+against ``power`` in both dtypes, at 0, and its gradients against ``p a^(p-1)`` and
+``a^p log a`` (0 at ``a = 0``); ``sincos`` against ``sin``/``cos`` and its derivatives."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rvdjax.core.numerics import nonneg_pow
+from rvdjax.core.numerics import atan2, cos, nonneg_pow, sin, sincos
 
 DTYPES = [jnp.float32, jnp.float64]
 
@@ -56,3 +56,69 @@ def test_nonneg_pow_at_zero_is_the_power_and_gradient_safe(dtype):
     np.testing.assert_array_equal(y[0], ref)
     assert np.all(da == 0) and np.all(dp == 0)
     assert float(nonneg_pow(jnp.asarray(0.0, dtype), jnp.asarray(0.0, dtype))) == 1.0
+
+
+_X = {
+    np.float32: np.concatenate(
+        [
+            np.linspace(-10.0, 10.0, 4001),
+            np.geomspace(1e-30, 1e6, 400),
+            -np.geomspace(1e-30, 1e6, 400),
+        ]
+    ),
+    np.float64: np.concatenate(
+        [
+            np.linspace(-10.0, 10.0, 4001),
+            np.geomspace(1e-300, 1e12, 400),
+            -np.geomspace(1e-300, 1e12, 400),
+        ]
+    ),
+}
+_sincos_and_grads = jax.jit(jax.vmap(lambda x: (sincos(x), jax.grad(sin)(x), jax.grad(cos)(x))))
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_sincos_matches_numpy_and_its_derivatives(dtype):
+    """Within one ulp (absolute) of numpy's float64 sin/cos over the documented range, exact
+    signs and relative accuracy near 0, and derivatives (cos, -sin)."""
+    x = _X[dtype].astype(dtype)
+    (s, c), ds, dc = (
+        jax.tree.map(lambda a: np.asarray(a, np.float64), o)
+        for o in _sincos_and_grads(jnp.asarray(x))
+    )
+    x64 = x.astype(np.float64)
+    eps = float(np.finfo(dtype).eps)
+    np.testing.assert_array_less(np.abs(s - np.sin(x64)), eps)
+    np.testing.assert_array_less(np.abs(c - np.cos(x64)), eps)
+    tiny = np.abs(x64) < 1e-3  # sin x = x (1 + O(x^2)): relative accuracy, the sign included
+    np.testing.assert_allclose(s[tiny], np.sin(x64[tiny]), rtol=2 * eps, atol=0)
+    np.testing.assert_allclose(ds, c, rtol=0, atol=0)
+    np.testing.assert_allclose(dc, -s, rtol=0, atol=0)
+    assert s[x64 == 0].size == 0 or np.all(s[x64 == 0] == 0)
+
+
+_atan2_and_grads = jax.jit(jax.vmap(jax.value_and_grad(atan2, argnums=(0, 1))))
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_atan2_matches_numpy_in_every_octant(dtype):
+    rng = np.random.default_rng(0)
+    ang = np.concatenate([rng.uniform(-np.pi, np.pi, 4000), np.arange(-8, 9) * np.pi / 4])
+    rad = 10 ** rng.uniform(-20, 20, ang.size)
+    y, x = (rad * np.sin(ang)).astype(dtype), (rad * np.cos(ang)).astype(dtype)
+    y = np.concatenate([y, [0, 0, 1, -1, 2.5]]).astype(dtype)  # the axes, and y = x
+    x = np.concatenate([x, [1, -1, 0, 0, 2.5]]).astype(dtype)
+    got, (dy, dx) = (
+        jax.tree.map(lambda a: np.asarray(a, np.float64), o)
+        for o in _atan2_and_grads(jnp.asarray(y), jnp.asarray(x))
+    )
+    y64, x64 = y.astype(np.float64), x.astype(np.float64)
+    ref = np.arctan2(y64, x64)
+    eps = float(np.finfo(dtype).eps)
+    np.testing.assert_array_less(np.abs(got - ref), 2 * eps * np.abs(ref) + (ref == 0))
+    assert np.all(got[ref == 0] == 0)
+    r2 = x64 * x64 + y64 * y64
+    fin = np.finfo(dtype)
+    ok = (r2 < float(fin.max) / 4) & (r2 > float(fin.tiny) / eps)  # x^2 + y^2 in the dtype's range
+    np.testing.assert_allclose(dy[ok], (x64 / r2)[ok], rtol=8 * eps)
+    np.testing.assert_allclose(dx[ok], (-y64 / r2)[ok], rtol=8 * eps)
