@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Key, Real
 
-from rvdjax.core.numerics import float_dtype, sin, sincos
+from rvdjax.core.numerics import float_dtype
 
 __all__ = [
     "DISTURBANCE_KINDS",
@@ -73,8 +73,7 @@ def sinusoid_disturbance(
         [6] wrench (N m, N).
     """
     theta = jnp.broadcast_to(frequency * t + phase, (6,))
-    sin_t, cos_t = sincos(theta)
-    base = jnp.where(_SIN_PATTERN_COS, cos_t, sin_t)
+    base = jnp.where(_SIN_PATTERN_COS, jnp.cos(theta), jnp.sin(theta))
     return amplitude * (_SIN_PATTERN_SIGN.astype(base.dtype) * base)
 
 
@@ -125,7 +124,7 @@ def bounded_random_disturbance(
     p = jax.random.uniform(k_p, shape, dtype=dtype, minval=0.0, maxval=_TWO_PI)
     u = jax.random.uniform(k_c, shape, dtype=dtype, minval=0.1, maxval=1.0)
     c = u / jnp.sum(u, axis=0)
-    s = jnp.sum(c * sin(w * jnp.asarray(t, dtype=dtype) + p), axis=0)
+    s = jnp.sum(c * jnp.sin(w * jnp.asarray(t, dtype=dtype) + p), axis=0)
     return bound * jnp.clip(s, -1.0, 1.0)
 
 

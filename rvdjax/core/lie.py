@@ -137,27 +137,27 @@ _D_SERIES = [_BERNOULLI[n - 1] / _F(2 * n) for n in range(1, 6)]
 
 
 def _coef_a(t2):
-    return _coefficient(t2, lambda t: numerics.sin(t) / t, _A_SERIES, 1 / _F(11), 0)
+    return _coefficient(t2, lambda t: jnp.sin(t) / t, _A_SERIES, 1 / _F(11), 0)
 
 
 def _coef_b(t2):
-    return _coefficient(t2, lambda t: (1 - numerics.cos(t)) / t**2, _B_SERIES, 1 / _F(12), 2)
+    return _coefficient(t2, lambda t: (1 - jnp.cos(t)) / t**2, _B_SERIES, 1 / _F(12), 2)
 
 
 def _coef_c(t2):
-    return _coefficient(t2, lambda t: (t - numerics.sin(t)) / t**3, _C_SERIES, 1 / _F(13), 3)
+    return _coefficient(t2, lambda t: (t - jnp.sin(t)) / t**3, _C_SERIES, 1 / _F(13), 3)
 
 
 def _coef_c2(t2):
     return _coefficient(
-        t2, lambda t: (t**2 + 2 * numerics.cos(t) - 2) / (2 * t**4), _C2_SERIES, 1 / _F(14), 4
+        t2, lambda t: (t**2 + 2 * jnp.cos(t) - 2) / (2 * t**4), _C2_SERIES, 1 / _F(14), 4
     )
 
 
 def _coef_c3(t2):
     return _coefficient(
         t2,
-        lambda t: (2 * t - 3 * numerics.sin(t) + t * numerics.cos(t)) / (2 * t**5),
+        lambda t: (2 * t - 3 * jnp.sin(t) + t * jnp.cos(t)) / (2 * t**5),
         _C3_SERIES,
         6 / _F(15),
         5,
@@ -168,7 +168,7 @@ def _coef_d(t2):
     # (1 - (t/2) cot(t/2)) / t^2; finite up to (not at) t = 2 pi, 1/pi^2 at t = pi.
     def closed(t):
         h = 0.5 * t
-        return (1 - h * numerics.cos(h) / numerics.sin(h)) / t**2
+        return (1 - h * jnp.cos(h) / jnp.sin(h)) / t**2
 
     return _coefficient(t2, closed, _D_SERIES, _BERNOULLI[5] / _F(12), 2)
 

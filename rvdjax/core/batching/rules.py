@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from rvdjax.core import numerics
 from rvdjax.core.batching.values import _P, _S, _entry, _small, _Val
 
 #: A ``dot_general`` of split operands with at most this many scalar products is emitted as
@@ -69,8 +70,24 @@ def _elementwise_split(prim, params, vals, n):
         entries = [o[idx] for o in objs]
         if any(jnp.ndim(e) for e in entries):
             entries = [_entry(e, n) for e in entries]
-        out[idx] = prim.bind(*entries, **params)
+        out[idx] = _bind_elementwise(prim, entries, params)
     return out
+
+
+# sin and cos on [B] entries: numerics.sincos, vectorised arithmetic where XLA's CPU backend
+# calls the C library per element (the closed loop's ~50 per control period).
+_SINCOS_INDEX = {"sin": 0, "cos": 1}
+
+
+def _bind_elementwise(prim, entries, params):
+    i = _SINCOS_INDEX.get(prim.name)
+    if (
+        i is not None
+        and jnp.ndim(entries[0]) == 1
+        and jnp.issubdtype(entries[0].dtype, jnp.floating)
+    ):
+        return numerics.sincos(entries[0])[i]
+    return prim.bind(*entries, **params)
 
 
 def _as_elementwise(v: _Val, shape, n):
