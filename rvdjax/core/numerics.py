@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-__all__ = ["float_dtype", "safe_sqrt", "safe_norm", "nonneg_pow", "sincos", "sin", "cos", "atan2"]
+__all__ = ["float_dtype", "safe_sqrt", "safe_norm", "nonneg_pow", "sincos", "atan2"]
 
 
 def float_dtype(*xs) -> jnp.dtype:
@@ -43,10 +43,10 @@ def nonneg_pow(a: Float[ArrayLike, "..."], p: Float[ArrayLike, "..."]) -> Float[
 
     Why not ``a ** p``: XLA's CPU backend emits a float ``pow`` as a scalar libm call per
     element, and ``exp``, ``log`` as vectorised polynomials (float32, 2048-element arrays:
-    2.9 ns against 0.85 ns per element). The controller takes 36 powers per control period,
-    and XLA shares ``log a`` between ``a ** l1`` and ``a ** l2``. The values agree with ``a ** p``
-    to a few ulp times ``|p log a|``. Gradient-safe by a double ``where``: the derivative at
-    ``a = 0`` is 0 (not ``0 * inf``), in ``a`` and in ``p``.
+    2.9 ns against 0.85 ns per element), and the controller takes 36 powers per control
+    period. The values agree with ``a ** p`` to a few ulp times ``1 + |p log a|``.
+    Gradient-safe by a double ``where``: the derivative at ``a = 0`` is 0 (not
+    ``0 * inf``), in ``a`` and in ``p``.
     """
     a = jnp.asarray(a)
     p = jnp.asarray(p, float_dtype(a, p))
@@ -100,8 +100,11 @@ def sincos(x: Float[ArrayLike, "..."]) -> tuple[Float[Array, "..."], Float[Array
     XLA's CPU backend evaluates ``sin`` and ``cos`` as scalar libm calls (float32, 2048
     elements: 1.57 ns per element for both, against 0.61 ns here), and the closed loop takes
     about 50 of them per control period (the SO(3)/SE(3) coefficient functions, the
-    sinusoidal disturbance). Here: the argument reduced by multiples of pi/4 (Cody-Waite, in
-    three parts) and Cephes' minimax polynomials on [-pi/4, pi/4], float32 and float64.
+    sinusoidal disturbance). The ``batch_last`` interpreter evaluates every batched ``sin``
+    and ``cos`` with this (the library code calls ``jnp.sin``/``jnp.cos``, which compile
+    faster where they run once per rollout or under ``vmap``). Here: the argument reduced
+    by multiples of pi/4 (Cody-Waite, in three parts) and Cephes' minimax polynomials on
+    [-pi/4, pi/4], float32 and float64.
     Within one ulp (absolute) of the exact values for |x| up to 1e6 (float32) and 1e12
     (float64) (``tests/core/test_numerics.py``). Derivative: ``(cos x, -sin x) dx``.
     """
@@ -129,16 +132,6 @@ def _sincos_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
     s, c = sincos(x)
     return (s, c), (c * dx, -s * dx)
-
-
-def sin(x: Float[ArrayLike, "..."]) -> Float[Array, "..."]:
-    """``sin x`` by :func:`sincos` (XLA shares the reduction with a ``cos`` of the same ``x``)."""
-    return sincos(x)[0]
-
-
-def cos(x: Float[ArrayLike, "..."]) -> Float[Array, "..."]:
-    """``cos x`` by :func:`sincos`."""
-    return sincos(x)[1]
 
 
 # atan on [0, 1]: beyond the split t -> (t - 1) / (t + 1) and pi/4 added; Cephes' atanf

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rvdjax.core.numerics import atan2, cos, nonneg_pow, sin, sincos
+from rvdjax.core.numerics import atan2, nonneg_pow, sincos
 
 DTYPES = [jnp.float32, jnp.float64]
 
@@ -74,7 +74,15 @@ _X = {
         ]
     ),
 }
-_sincos_and_grads = jax.jit(jax.vmap(lambda x: (sincos(x), jax.grad(sin)(x), jax.grad(cos)(x))))
+_sincos_and_grads = jax.jit(
+    jax.vmap(
+        lambda x: (
+            sincos(x),
+            jax.grad(lambda u: sincos(u)[0])(x),
+            jax.grad(lambda u: sincos(u)[1])(x),
+        )
+    )
+)
 
 
 @pytest.mark.parametrize("dtype", DTYPES)

@@ -23,6 +23,10 @@ one of three forms:
 * **packed** (larger values: recorded trajectories, network layers): one array with the
   batch axis **last** (``[..., B]``), every primitive's parameters extended by that axis.
 
+Batched ``sin`` and ``cos`` entries are evaluated by ``rvdjax.core.numerics.sincos``
+(vectorised arithmetic, where XLA's CPU backend calls the C library per element; within
+one ulp of it).
+
 A split value used more than once is materialised: each entry divided by a runtime 1.0
 (exact), since XLA's fusion would otherwise recompute a cheap producer inside every
 consumer, and a 3x3 product feeding nine entries compounds that (``values._materialize``).
