@@ -224,10 +224,14 @@ def test_vmapped_closed_loop_gains_in_band_and_grad_finite_matching_fd():
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(g))
     assert abs(float(g.alpha)) > 0
     assert float(jnp.max(jnp.abs(g.nets.estimator["hidden"]["kernel"]))) > 0  # online update
-    h = 1e-5
+    # The objective's slope in alpha is small (~1e-3): a step of 1e-5 leaves the difference
+    # to the rollout's rounding (measured: central differences of 1e-3, 1e-4, 1e-5, 3e-6 are
+    # 2e-6, 2e-5, 6e-5, 4e-4 from the gradient), 1e-3 to truncation.
+    h_alpha = 1e-3
     fwd_a = lambda a: float(_VG(_with(sim, alpha=jnp.asarray(a)).params, sim)[0][0])
-    fd = (fwd_a(2.0 + h) - fwd_a(2.0 - h)) / (2 * h)
+    fd = (fwd_a(2.0 + h_alpha) - fwd_a(2.0 - h_alpha)) / (2 * h_alpha)
     assert float(g.alpha) == pytest.approx(fd, rel=1e-4, abs=1e-10)
+    h = 1e-5
     flat, unravel = ravel_pytree(sim.params.nets.gain)
     gf = np.asarray(ravel_pytree(g.nets.gain)[0])
     assert np.count_nonzero(gf) > 0.5 * gf.size
