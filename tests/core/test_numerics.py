@@ -1,6 +1,7 @@
 """Tests of rvdjax.core.numerics against NumPy's float64 functions (the oracle): ``nonneg_pow``
 against ``power`` in both dtypes, at 0, and its gradients against ``p a^(p-1)`` and
-``a^p log a`` (0 at ``a = 0``); ``sincos`` against ``sin``/``cos`` and its derivatives."""
+``a^p log a`` (0 at ``a = 0``); ``sincos`` against ``sin``/``cos`` and ``atan2`` against
+``arctan2`` in every octant, with their derivatives."""
 
 import jax
 import jax.numpy as jnp

@@ -81,11 +81,7 @@ _SINCOS_INDEX = {"sin": 0, "cos": 1}
 
 def _bind_elementwise(prim, entries, params):
     i = _SINCOS_INDEX.get(prim.name)
-    if (
-        i is not None
-        and jnp.ndim(entries[0]) == 1
-        and jnp.issubdtype(entries[0].dtype, jnp.floating)
-    ):
+    if i is not None and jnp.ndim(entries[0]) == 1:  # sincos handles any dtype
         return numerics.sincos(entries[0])[i]
     return prim.bind(*entries, **params)
 
