@@ -10,15 +10,25 @@ executable) compiles each program once. The directory is
 environment. Reads and writes are locked (a size limit, far above what the suite writes).
 
 XLA's CPU code generation: the suite compiles with the classic (not the MLIR fusion)
-emitters and LLVM at -O0 (:data:`TEST_XLA_FLAGS`, appended to ``XLA_FLAGS`` and so inherited
-by every subprocess and notebook kernel). The programs and their floating-point semantics
-are the same (XLA's CPU fast math stays off); they compile in about half the time and run
-slower, which suits tests of small batches. Measured on a paper-scenario value-and-grad of
-2 rollouts: 16.0 s -> 7.5 s compile; ``tests/sim/test_closed_loop.py`` cold: 112 s -> 77 s.
-``RVDJAX_TEST_XLA_DEFAULTS=1`` runs the suite with XLA's default code generation instead.
-Benchmarks never use these flags.
+emitters, LLVM at -O0, and each program's LLVM module in one piece (:data:`TEST_XLA_FLAGS`,
+appended to ``XLA_FLAGS`` and so inherited by every subprocess and notebook kernel). The
+programs and their floating-point semantics are the same (XLA's CPU fast math stays off);
+they compile in about half the time and run slower, which suits tests of small batches.
+Measured on a paper-scenario value-and-grad of 2 rollouts: 16.0 s -> 7.5 s compile;
+``tests/sim/test_closed_loop.py`` cold: 112 s -> 77 s. Splitting the module for parallel
+code generation (XLA's default, up to 32 parts) cost 10 % of a compile in ``llvm::SplitModule``
+and gains nothing when both cores run a test worker: 8.0 -> 6.5 s (medians of 3, a paper
+value-and-grad of 8 s with Heun steps). ``RVDJAX_TEST_XLA_DEFAULTS=1`` runs the suite with
+XLA's default code generation instead. Benchmarks never use these flags.
+
+Tracing and lowering (about 40 % of the in-process compile time of a cold run) allocate
+millions of short-lived Python objects, and the cyclic garbage collector's default
+thresholds spent 4 % of it in ``gc_collect_main``; freezing what is imported and collecting
+the youngest generation every 50 000 allocations made a paper value-and-grad's trace and
+lowering 5.4 -> 4.5 s (medians of 3).
 """
 
+import gc
 import os
 from pathlib import Path
 
@@ -34,7 +44,11 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(16 * 2**30))
 
 #: XLA flags of the test processes (module doc).
-TEST_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false", "--xla_backend_optimization_level=0")
+TEST_XLA_FLAGS = (
+    "--xla_cpu_use_fusion_emitters=false",
+    "--xla_backend_optimization_level=0",
+    "--xla_cpu_parallel_codegen_split_count=1",
+)
 if os.environ.get("RVDJAX_TEST_XLA_DEFAULTS") != "1":
     _flags = os.environ.get("XLA_FLAGS", "").split()
     os.environ["XLA_FLAGS"] = " ".join(_flags + [f for f in TEST_XLA_FLAGS if f not in _flags])
@@ -44,3 +58,9 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 
 import rvdjax  # noqa: E402,F401
+
+# Python's cyclic garbage collector (module doc): what is imported by now lives for the whole
+# run, so it is moved out of the collected generations, and the youngest generation is
+# collected every 50 000 allocations instead of 700.
+gc.freeze()
+gc.set_threshold(50_000, 20, 20)

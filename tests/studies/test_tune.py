@@ -403,9 +403,11 @@ def test_antithetic_pairs_per_rollout_gradients_and_accumulation():
 
 def test_gradients_through_the_smooth_saturations_match_finite_differences():
     """The flight-like preset trains on its smooth surrogate (soft_clip for the thruster and
-    wheel limits, no pulses): 3 s of it with the torque saturated throughout (35 deg of
-    initial attitude error against 0.2 N m), the gradient of the objective w.r.t. every free
-    gain is finite, nonzero and matches central differences (the hard clip's would be 0)."""
+    wheel limits, no pulses): 3 s of it, the torque saturated (35 deg of initial attitude
+    error against 0.2 N m; soft_clip itself is tested in tests/core/test_actuators.py), the
+    gradient of the objective w.r.t. every free gain is finite, nonzero and matches central
+    differences (the hard clip's would be 0). The differences use the gradient function's own
+    forward value: one compile (a separate forward program cost a third of the test)."""
     from rvdjax.config import preset
 
     scn = tune.smooth_surrogate(preset("realistic"))
@@ -413,33 +415,14 @@ def test_gradients_through_the_smooth_saturations_match_finite_differences():
     assert tune.smooth_surrogate(scn) == scn and tune.smooth_surrogate(SCN) == SCN
     scn = scn.with_overrides(["sim.horizon=3", "sim.solver=euler", "tune.record_every=1"])
     problem = tune.make_problem(scn, "gains")
+    assert float(problem.sim.actuators.torque_max) == 0.2
     theta = tune.initial_theta(problem)
     (loss, _), g = tune.loss_and_grad(theta, problem, KEY, IDX, ONE)
     gf = np.asarray(ravel_pytree(g)[0])
     assert np.all(np.isfinite(gf)) and np.count_nonzero(gf) >= 12
-    flat, unravel = ravel_pytree(theta)
-
-    @jax.jit
-    def forward(xs):  # [P, 16] -> batch objective [P] and peak torque [P], one compile
-        def one(x):
-            terms, tr = jax.vmap(lambda i: tune.objective._rollout(problem, unravel(x), KEY, i))(
-                IDX
-            )
-            return jnp.mean(terms @ problem.weights), jnp.max(jnp.abs(tr.torque))
-
-        return jax.vmap(one)(xs)
-
     rng = np.random.default_rng(5)
     dirs = [rng.standard_normal(gf.size) for _ in range(2)]
-    h = 1e-5
-    xs = [flat] + [flat + s * h * jnp.asarray(v) for v in dirs for s in (1.0, -1.0)]
-    J, peak = (np.asarray(a) for a in forward(jnp.stack(xs)))
-    assert J[0] == pytest.approx(float(loss), rel=1e-9)  # two programs: rounding only
-    # the wheels saturate: soft_clip at the controller's limit and again at the wheels'
-    # pins the torque at 0.174 N m, below the hard 0.2 N m
-    assert peak[0] == pytest.approx(0.1743, abs=1e-3)
-    assert float(problem.sim.actuators.torque_max) == 0.2
-    fd = (J[1::2] - J[2::2]) / (2 * h)
+    fd = np.array([_loss_central(problem, theta, jnp.asarray(v), 1e-5) for v in dirs])
     ad = np.array([gf @ v for v in dirs])
     np.testing.assert_allclose(ad, fd, rtol=1e-4)
 
