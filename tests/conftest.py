@@ -64,3 +64,37 @@ import rvdjax  # noqa: E402,F401
 # collected every 50 000 allocations instead of 700.
 gc.freeze()
 gc.set_threshold(50_000, 20, 20)
+
+
+#: The slowest test files, slowest first (seconds of tests per file in a cold run,
+#: 2026-12-19). ``--dist loadfile`` hands each worker one file at a time, and xdist's default
+#: order (the most tests first) leaves these few-test, long files to the end, where one worker
+#: finishes them alone: a greedy schedule of the measured per-file times in that order loads
+#: the two workers 456 s and 394 s, and in this order (longest first) 425 s and 425 s.
+SLOW_FILES = (
+    "studies/test_tune.py",
+    "test_notebooks.py",
+    "sim/test_distributed.py",
+    "sim/test_closed_loop.py",
+    "studies/test_montecarlo.py",
+    "control/test_nn_smc.py",
+    "core/test_lie.py",
+    "core/test_integrate.py",
+    "studies/test_flight.py",
+    "bench/test_bench.py",
+)
+_missing = [f for f in SLOW_FILES if not (Path(__file__).resolve().parent / f).is_file()]
+assert not _missing, f"tests/conftest.py SLOW_FILES names missing files: {_missing}"
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """The files of :data:`SLOW_FILES` first, in that order, then the rest as collected
+    (``--no-loadscope-reorder`` in ``pyproject.toml`` keeps this order under xdist)."""
+    tests = Path(__file__).resolve().parent
+    rank = {name: i for i, name in enumerate(SLOW_FILES)}
+
+    def key(item):
+        rel = Path(item.fspath).resolve().relative_to(tests).as_posix()
+        return rank.get(rel, len(SLOW_FILES))
+
+    items[:] = sorted(items, key=key)  # stable: each file's tests keep their order
