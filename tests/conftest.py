@@ -1,13 +1,16 @@
-"""Test setup: JAX's 64-bit mode, and one persistent compilation cache for the whole run.
+"""Test setup: JAX's 64-bit mode, and one persistent compilation cache for the subprocesses.
 
-The suite's time is mostly XLA compiles, and the same program is often compiled more than
-once in a run: by both pytest-xdist workers, by the notebooks' kernels and by the
-subprocesses that run the CLI. Pointing every process at one cache directory (JAX's
-persistent compilation cache, keyed by the compiled program, so a hit is the same
-executable) compiles each program once. The directory is
-``.pytest_cache/jax-compilation-cache-locked`` under the repository (set
-``JAX_COMPILATION_CACHE_DIR`` to use another one); subprocesses inherit it through the
-environment. Reads and writes are locked (a size limit, far above what the suite writes).
+The suite's time is mostly XLA compiles. The processes it starts (the CLI, the notebooks'
+kernels, the multi-process jobs) often compile the same program as each other: a killed
+sweep's processes and its resume, the processes of one job. They share one cache directory
+(JAX's persistent compilation cache, keyed by the compiled program, so a hit is the same
+executable): ``.pytest_cache/jax-compilation-cache-locked`` under the repository (set
+``JAX_COMPILATION_CACHE_DIR`` to use another one), inherited through the environment. Reads
+and writes are locked (a size limit, far above what the suite writes). The test processes
+themselves do not use it: the two xdist workers run different files and hit it once in a
+cold run, and writing each of their compiles to it cost 13-46 of 193 CPU-seconds on
+``tests/core tests/control`` (two alternating pairs of runs); with it off in-process, a cold
+``pytest -n 2`` took 923 CPU-seconds instead of 988 (2-core Xeon, 2026-12-20).
 
 XLA's CPU code generation: the suite compiles with the classic (not the MLIR fusion)
 emitters, LLVM at -O0, and each program's LLVM module in one piece (:data:`TEST_XLA_FLAGS`,
@@ -56,6 +59,8 @@ if os.environ.get("RVDJAX_TEST_XLA_DEFAULTS") != "1":
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+# The persistent cache serves the subprocesses only (module doc).
+jax.config.update("jax_enable_compilation_cache", False)
 
 import rvdjax  # noqa: E402,F401
 
