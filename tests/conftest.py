@@ -1,8 +1,8 @@
 """Test setup: JAX's 64-bit mode, and one persistent compilation cache for the subprocesses.
 
 The suite's time is mostly XLA compiles. The processes it starts (the CLI, the notebooks'
-kernels, the multi-process jobs) often compile the same program as each other: a killed
-sweep's processes and its resume, the processes of one job. They share one cache directory
+kernels, the multi-process jobs) often compile the same program as each other (a killed
+sweep's processes and its resume). They share one cache directory
 (JAX's persistent compilation cache, keyed by the compiled program, so a hit is the same
 executable): ``.pytest_cache/jax-compilation-cache-locked`` under the repository (set
 ``JAX_COMPILATION_CACHE_DIR`` to use another one), inherited through the environment. Reads
