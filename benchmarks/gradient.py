@@ -5,7 +5,7 @@ The objective (``rvdjax.bench.objective``) is the mean over a batch of noisy rol
 gradient is taken with respect to the SMC gains ``sim.params.gains`` (k1, k2, l1, l2, ks1,
 ks2). Each (dtype, batch) runs in its own worker process; memory is reported two ways: XLA's
 buffer assignment of the compiled executable (arguments + outputs + temporaries: what the
-run needs) and the process's peak resident memory during the timed calls (the peak mark is
+run needs) and the process's peak resident memory during the first call (the peak mark is
 reset after compiling, so compile memory is not counted).
 
 Batches above ``--chunk`` (256) run as ``jax.lax.map`` over vmapped chunks in both passes
@@ -173,7 +173,7 @@ def markdown(data: dict) -> str:
 
 
 def _delta(r: dict):
-    """Peak RSS during the timed calls minus the RSS before them (MiB)."""
+    """Peak RSS during the first call minus the RSS before it (MiB)."""
     a, b = r.get("rss_before_run_mb"), r.get("run_peak_rss_mb")
     return None if a is None or b is None else b - a
 

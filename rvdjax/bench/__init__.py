@@ -11,6 +11,7 @@ from rvdjax.bench.measure import (
     reset_peak_rss,
     rss_mb,
     timed,
+    timed_together,
     xla_memory,
 )
 from rvdjax.bench.run import GRAD_MAX_BYTES, QUICK, STANDARD, clean_result, format_text, run_bench
@@ -44,6 +45,7 @@ __all__ = [
     "reset_peak_rss",
     "peak_rss_since_reset_mb",
     "timed",
+    "timed_together",
     "batch_keys",
     "measure_forward",
     "measure_gradient",

@@ -31,6 +31,7 @@ __all__ = [
     "peak_rss_since_reset_mb",
     "peak_rss_mb",
     "timed",
+    "timed_together",
     "batch_keys",
     "measure_forward",
     "measure_gradient",
@@ -89,10 +90,37 @@ def timed(fn, args, repeats: int, max_bytes: float | None = None) -> dict:
     """Ahead-of-time compile, first call, then ``repeats`` later calls of a jitted ``fn``.
 
     Memory: XLA's buffer assignment of the executable (``peak_bytes``: arguments, outputs
-    and temporaries) and, on Linux, the process's resident memory before the calls and its
-    peak during them (``run_peak_rss_mb``; the peak mark is reset after compiling). If
-    ``max_bytes`` is given and XLA's estimate exceeds it, nothing is run (``skipped``).
+    and temporaries) and, on Linux, the process's resident memory before the first call and
+    its peak during it (``run_peak_rss_mb``; the peak mark is reset after compiling; later
+    calls allocate the same buffers). If ``max_bytes`` is given and XLA's estimate exceeds
+    it, nothing is run (``skipped``).
     """
+    return timed_together([(fn, args)], repeats, max_bytes)[0]
+
+
+def timed_together(calls, repeats: int, max_bytes: float | None = None) -> list[dict]:
+    """:func:`timed` for several ``(fn, args)`` at once, their calls interleaved.
+
+    Each is compiled and called once first, in order; then ``repeats`` rounds call each once
+    in turn. The load of these shared machines drifts by tens of percent over minutes, so
+    the ratio of two medians (a gradient over its forward pass) is only meaningful when both
+    were timed over the same minutes. Returns one :func:`timed` result per call.
+    """
+    prepared = [_first_call(fn, args, max_bytes) for fn, args in calls]
+    runs = [(i, c) for i, (c, _) in enumerate(prepared) if c is not None]
+    times = {i: [] for i, _ in runs}
+    for _ in range(max(1, repeats)):
+        for i, compiled in runs:
+            s = time.perf_counter()
+            prepared[i][1]["_out"] = jax.block_until_ready(compiled(*calls[i][1]))
+            times[i].append(time.perf_counter() - s)
+    for i, _ in runs:
+        prepared[i][1].update({"median_s": statistics.median(times[i]), "times_s": times[i]})
+    return [res for _, res in prepared]
+
+
+def _first_call(fn, args, max_bytes):
+    """``(compiled, result so far)`` of :func:`timed`; ``compiled`` is ``None`` if skipped."""
     t0 = time.perf_counter()
     compiled = fn.lower(*args).compile()
     t1 = time.perf_counter()
@@ -100,28 +128,15 @@ def timed(fn, args, repeats: int, max_bytes: float | None = None) -> dict:
     res = {"compile_s": t1 - t0, **mem}
     if max_bytes is not None and mem["peak_bytes"] is not None and mem["peak_bytes"] > max_bytes:
         res["skipped"] = f"XLA peak estimate {mem['peak_bytes'] / 2**30:.1f} GiB > limit"
-        return res
+        return None, res
     res["rss_before_run_mb"] = rss_mb()
     have_reset = reset_peak_rss()
     t1 = time.perf_counter()
-    out = jax.block_until_ready(compiled(*args))
-    t2 = time.perf_counter()  # first call = compile + first run
-    times = []
-    for _ in range(max(1, repeats)):
-        s = time.perf_counter()
-        out = jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - s)
-    res.update(
-        {
-            "first_run_s": t2 - t1,
-            "median_s": statistics.median(times),
-            "times_s": times,
-            "run_peak_rss_mb": peak_rss_since_reset_mb() if have_reset else None,
-            "_out": out,
-        }
-    )
+    res["_out"] = jax.block_until_ready(compiled(*args))
+    res["first_run_s"] = time.perf_counter() - t1  # first call = compile + first run
+    res["run_peak_rss_mb"] = peak_rss_since_reset_mb() if have_reset else None
     res["first_call_s"] = res["compile_s"] + res["first_run_s"]
-    return res
+    return compiled, res
 
 
 def batch_keys(seed: int, n: int):
@@ -184,7 +199,9 @@ def measure_gradient(
     checkpoint: bool = False,
     engine: str = "vmap",
 ) -> dict:
-    """Time and memory of ``value_and_grad(objective)`` against ``objective`` alone.
+    """Time and memory of ``value_and_grad(objective)`` against ``objective`` alone, their
+    calls interleaved (:func:`timed_together`) so that ``grad_over_forward`` compares them
+    under the same load.
 
     ``max_bytes``: do not run an executable whose XLA memory estimate exceeds it (its compile
     time and estimate are still reported). ``parts``: which of the two to measure.
@@ -215,15 +232,16 @@ def measure_gradient(
         "n_steps": sim.n_steps,
     }
     value = gval = grads = None
-    if "forward" in parts:
-        rf = timed(fwd, (gains, sim, keys), repeats, max_bytes)
-        value = float(rf.pop("_out")) if "_out" in rf else None
-        res["forward"] = rf
-    if "gradient" in parts:
-        rg = timed(vg, (gains, sim, keys), repeats, max_bytes)
+    fns = {"forward": fwd, "gradient": vg}
+    names = [p for p in ("forward", "gradient") if p in parts]
+    timings = timed_together([(fns[p], (gains, sim, keys)) for p in names], repeats, max_bytes)
+    res.update(zip(names, timings, strict=True))
+    if "_out" in res.get("forward", {}):
+        value = float(res["forward"].pop("_out"))
+    if "gradient" in res:
+        rg = res["gradient"]
         if "_out" in rg:
             gval, grads = rg.pop("_out")
-        res["gradient"] = rg
         if rg["temp_bytes"] is not None:
             res["grad_temp_bytes_per_rollout_step"] = rg["temp_bytes"] / (padded * sim.n_steps)
     rf, rg = res.get("forward", {}), res.get("gradient", {})

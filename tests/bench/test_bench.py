@@ -83,6 +83,39 @@ def test_map_batch_chunks_and_engines_give_the_vmapped_values():
         W.map_batch(f, sim, keys, None, "pmap")
 
 
+def test_timed_together_interleaves_the_calls_and_skips_over_the_memory_limit():
+    """Each function's first call in order, then rounds of one call each (the log of an
+    ordered host callback); a function over ``max_bytes`` is compiled, not run."""
+    import jax
+    import jax.numpy as jnp
+    from jax.experimental import io_callback
+
+    from rvdjax.bench.measure import timed, timed_together
+
+    log = []
+
+    def logged(name):
+        def f(x):
+            io_callback(lambda: log.append(name), None, ordered=True)
+            return x * 2.0
+
+        return jax.jit(f)
+
+    x = jnp.ones(3)
+    ra, rb = timed_together([(logged("a"), (x,)), (logged("b"), (x,))], repeats=3)
+    assert log == ["a", "b"] * 4
+    for r in (ra, rb):
+        assert len(r["times_s"]) == 3 and r["median_s"] == sorted(r["times_s"])[1]
+        assert r["first_call_s"] >= r["compile_s"] > 0
+        np.testing.assert_array_equal(r["_out"], 2.0 * np.ones(3))
+    log.clear()
+    big = jax.jit(lambda x: jnp.outer(x, x))  # a 64 MiB output
+    skipped, ran = timed_together([(big, (jnp.ones(4096),)), (logged("c"), (x,))], 2, 1e5)
+    assert "skipped" in skipped and "median_s" not in skipped and ran["median_s"] > 0
+    assert log == ["c"] * 3
+    assert timed(logged("d"), (x,), 2)["times_s"] and log[3:] == ["d"] * 3
+
+
 def test_bench_rejects_bad_arguments(capsys):
     assert cli.main(["bench", "--quick", "--batch", "0"]) == 2
     err = capsys.readouterr().err
