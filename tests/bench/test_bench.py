@@ -109,7 +109,7 @@ def test_timed_together_interleaves_the_calls_and_skips_over_the_memory_limit():
         assert r["first_call_s"] >= r["compile_s"] > 0
         np.testing.assert_array_equal(r["_out"], 2.0 * np.ones(3))
     log.clear()
-    big = jax.jit(lambda x: jnp.outer(x, x))  # a 64 MiB output
+    big = jax.jit(lambda x: jnp.outer(x, x))  # a 4096 x 4096 output
     skipped, ran = timed_together([(big, (jnp.ones(4096),)), (logged("c"), (x,))], 2, 1e5)
     assert "skipped" in skipped and "median_s" not in skipped and ran["median_s"] > 0
     assert log == ["c"] * 3
