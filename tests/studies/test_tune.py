@@ -275,6 +275,31 @@ def test_cmaes_finds_the_minimum_of_an_ill_conditioned_quadratic():
     assert float(state.sigma) < 1e-4
 
 
+def test_tuning_in_float32_warns_before_anything_is_compiled(monkeypatch):
+    """``tune.run`` on a float32 scenario warns (naming sim.dtype and float64) before it
+    builds the problem; a float64 one does not warn."""
+    import importlib
+    import warnings
+
+    # the package's `run` is the function; the module is what calls make_problem
+    run_module = importlib.import_module("rvdjax.studies.tune.run")
+
+    class Built(Exception):
+        pass
+
+    def stop(*args, **kwargs):
+        raise Built
+
+    monkeypatch.setattr(run_module, "make_problem", stop)
+    with pytest.warns(UserWarning, match=r"float32 \(sim.dtype\).*tune in float64"):
+        with pytest.raises(Built):
+            tune.run(SCN.with_overrides(['sim.dtype="float32"']), quiet=True, plot=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(Built):
+            tune.run(SCN, quiet=True, plot=False)
+
+
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_reparameterisation_keeps_constraints(dtype):
     rng = np.random.default_rng(0)

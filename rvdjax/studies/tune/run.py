@@ -60,6 +60,7 @@ import json
 import math
 import os
 import time
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -236,6 +237,25 @@ def quick_overrides(scn: Scenario) -> list[str]:
     ]
 
 
+def _warn_float32(scn: Scenario) -> None:
+    """Warn that a float32 tuning gradient can be mostly rounding error (``sim.dtype``).
+
+    Measured against float64 on the same keys (``docs/performance.md``, "float32 or
+    float64"): on the flight-like preset over 100-300 s, the float32 gradient of this
+    objective is off by 12-13 % of its norm. At 100 s that is about 3x the sampling error of
+    the preset's batch of 8 rollouts, so float32 makes the gradient noisier than its
+    minibatch does.
+    """
+    if build.resolve_dtype(scn.sim.dtype) == np.float32:
+        warnings.warn(
+            "tuning in float32 (sim.dtype): the gradient's rounding error grows with the horizon "
+            "and can exceed its sampling noise (on the realistic preset 12-13 % of its norm over "
+            "100-300 s, at 100 s 3x the sampling error of a batch of 8; docs/performance.md); "
+            "tune in float64 unless memory or an accelerator needs float32",
+            stacklevel=3,
+        )
+
+
 def run(
     scn: Scenario,
     *,
@@ -271,6 +291,7 @@ def run(
     if steps != t.steps:
         scn = scn.replace(tune={"steps": steps})
     what = t.what if what is None else what
+    _warn_float32(scn)
     train_h = t.horizon if t.horizon > 0 else scn.sim.horizon
     problem = make_problem(smooth_surrogate(scn), what, nets, horizon=train_h)
     problem_val = make_problem(scn, what, nets, record_every=1, checkpoint=False)
