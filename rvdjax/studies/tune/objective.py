@@ -381,8 +381,8 @@ def lower_loss_and_grad(
 def rollout_gradients(theta, problem: Problem, base_key, indices, *, signs=None, devices=None):
     """``(J [B], grads)``: each rollout's objective and its own gradient with respect to
     ``theta`` (a pytree of ``theta``'s structure with a leading ``[B]`` axis), for studies of
-    the gradient estimator's variance (``experiments/gradient_variance.py``); split over the
-    mesh of ``devices`` as :func:`loss_and_grad`."""
+    the gradient estimator's variance (``experiments/gain_tuning.py --variance``); split over
+    the mesh of ``devices`` as :func:`loss_and_grad`."""
     devs = _devices(devices)
     idx, _, batch = _over_mesh(indices, devs, pad_with_first=True)
     sg = _signs(signs, indices, idx.size, np.dtype(problem.weights.dtype))
