@@ -107,15 +107,20 @@ def timed_together(calls, repeats: int, max_bytes: float | None = None) -> list[
     were timed over the same minutes. Returns one :func:`timed` result per call.
     """
     prepared = [_first_call(fn, args, max_bytes) for fn, args in calls]
-    runs = [(i, c) for i, (c, _) in enumerate(prepared) if c is not None]
-    times = {i: [] for i, _ in runs}
+    runs = [
+        (c, res, args)
+        for (c, res), (_, args) in zip(prepared, calls, strict=True)
+        if c is not None  # not skipped
+    ]
+    for _, res, _ in runs:
+        res["times_s"] = []
     for _ in range(max(1, repeats)):
-        for i, compiled in runs:
+        for compiled, res, args in runs:
             s = time.perf_counter()
-            prepared[i][1]["_out"] = jax.block_until_ready(compiled(*calls[i][1]))
-            times[i].append(time.perf_counter() - s)
-    for i, _ in runs:
-        prepared[i][1].update({"median_s": statistics.median(times[i]), "times_s": times[i]})
+            res["_out"] = jax.block_until_ready(compiled(*args))
+            res["times_s"].append(time.perf_counter() - s)
+    for _, res, _ in runs:
+        res["median_s"] = statistics.median(res["times_s"])
     return [res for _, res in prepared]
 
 
