@@ -33,18 +33,16 @@ def main(argv=None) -> int:
 
     import jax
     import numpy as np
+    from jax.flatten_util import ravel_pytree
 
     from rvdjax import bench
-
-    def flat(tree):
-        return np.concatenate([np.ravel(np.asarray(x, np.float64)) for x in jax.tree.leaves(tree)])
 
     def gradient(dtype, horizon, engine):
         scn = bench.workload(dtype, horizon, DT[args.preset], preset_name=args.preset)
         sim = dataclasses.replace(bench.simulation(scn), checkpoint=True)
         _, vg, _, _ = bench.gradient_fns(jax.devices()[:1], None, engine)
         value, grads = vg(sim.params.gains, sim, bench.batch_keys(0, args.batch))
-        return float(value), flat(grads)
+        return float(value), np.asarray(ravel_pytree(grads)[0], np.float64)
 
     engines = [e.strip() for e in args.engines.split(",") if e.strip()]
     rows = []
