@@ -22,7 +22,7 @@ import jaxlib
 import numpy as np
 
 from rvdjax.bench.workload import forward_fn, gradient_fns, simulation
-from rvdjax.sim.devices import padded_size
+from rvdjax.sim.devices import choose_engine, padded_size
 
 __all__ = [
     "xla_memory",
@@ -155,16 +155,18 @@ def measure_forward(
     repeats: int = 3,
     seed: int = 0,
     chunk: int | None = None,
-    engine: str = "vmap",
+    engine: str = "auto",
 ) -> dict:
     """Forward throughput of ``batch`` rollouts of ``scn`` sharded over ``devices``.
 
     A batch that does not divide among the devices is padded (the padding is computed and
     not counted). ``chunk``: see :func:`forward_fn` (only used when a device's share of the
     batch exceeds it). Returns times (s), ``rollouts_per_s``, ``steps_per_s`` (control
-    periods of all rollouts per second) and XLA's memory estimate.
+    periods of all rollouts per second) and XLA's memory estimate. ``engine``: ``auto``
+    (``rvdjax.sim.devices.choose_engine`` for the padded batch), ``vmap`` or ``batch_last``.
     """
     devices = list(jax.devices() if devices is None else devices)
+    engine = choose_engine(engine, padded_size(batch, len(devices)), devices)[0]
     sim = simulation(scn)
     if chunk is not None and math.ceil(batch / len(devices)) <= chunk:
         chunk = None  # one chunk per device: the plain vmap
@@ -202,7 +204,7 @@ def measure_gradient(
     parts=("forward", "gradient"),
     chunk: int | None = None,
     checkpoint: bool = False,
-    engine: str = "vmap",
+    engine: str = "auto",
 ) -> dict:
     """Time and memory of ``value_and_grad(objective)`` against ``objective`` alone, their
     calls interleaved (:func:`timed_together`) so that ``grad_over_forward`` compares them
@@ -212,10 +214,12 @@ def measure_gradient(
     time and estimate are still reported). ``parts``: which of the two to measure.
     ``chunk``: :func:`objective`'s chunking, used on a single device for batches above it.
     ``checkpoint``: run with ``Simulation.checkpoint`` (``jax.checkpoint`` on each step).
-    ``engine``: ``vmap`` or ``batch_last`` (``rvdjax.bench.workload.map_batch``).
+    ``engine``: ``auto`` (resolved for the padded batch), ``vmap`` or ``batch_last``
+    (``rvdjax.bench.workload.map_batch``).
     """
 
     devices = list(jax.devices() if devices is None else devices)
+    engine = choose_engine(engine, padded_size(batch, len(devices)), devices)[0]
     sim = simulation(scn)
     if checkpoint:
         sim = dataclasses.replace(sim, checkpoint=True)

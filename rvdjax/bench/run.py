@@ -88,7 +88,7 @@ def run_bench(
     skip_grad: bool = False,
     chunk: int | None = DEFAULT_CHUNK,
     checkpoint: bool = True,
-    engine: str = "vmap",
+    engine: str = "auto",
     quiet: bool = False,
 ) -> dict:
     """Run the quick (or standard) set in this process; returns the JSON-ready result.
@@ -101,8 +101,9 @@ def run_bench(
     ``realistic_batch``: also time the flight-like workload (preset ``realistic``, float32,
     ``realistic_horizon``, default its 900 s at 10 Hz) at this batch beside the paper's
     (0: skip; with ``preset_name = "realistic"`` the main forward is that workload already).
-    ``engine``: how every JAX batch is vectorised, ``vmap`` or ``batch_last``
-    (``rvdjax.bench.workload.ENGINES``).
+    ``engine``: how every JAX batch is vectorised: ``auto`` (per batch,
+    ``rvdjax.sim.devices.choose_engine``; each measurement records its engine), ``vmap`` or
+    ``batch_last``.
 
     Headline keys: ``rollouts_per_s`` (forward, largest batch of the first dtype),
     ``scipy_rollouts_per_s``, ``speedup`` (their ratio), ``numpy_rollouts_per_s``,

@@ -27,8 +27,9 @@ from jax.sharding import PartitionSpec as P
 
 from rvdjax.config import Scenario, preset
 from rvdjax.core.batching import vectorize
-from rvdjax.sim import build, closed_loop
+from rvdjax.sim import closed_loop
 from rvdjax.sim.devices import batch_shardings
+from rvdjax.sim.setup import setup
 
 __all__ = [
     "EFFORT_WEIGHT",
@@ -78,8 +79,9 @@ def workload(
 
 
 def simulation(scn):
-    """``build.simulation`` without the sampled-stability warning (benchmarks only time)."""
-    return build.simulation(scn, warn=False)
+    """The workload's simulation (``rvdjax.sim.setup.setup``; benchmarks only time, so
+    without the sampled-stability warning)."""
+    return setup(scn).sim
 
 
 # ------------------------------------------------------------------------- JAX functions

@@ -7,9 +7,8 @@ import json
 
 from rvdjax.bench.run import QUICK, STANDARD, format_text, run_bench
 from rvdjax.bench.workload import DEFAULT_CHUNK
-from rvdjax.cli.common import add_device_args, check_outfile, check_positive
+from rvdjax.cli.common import add_device_args, add_engine_arg, check_outfile, check_positive
 from rvdjax.config import PRESETS
-from rvdjax.core.batching import ENGINES
 from rvdjax.io.atomic import atomic_write_json
 from rvdjax.sim.devices import configure_cpu_devices
 
@@ -88,14 +87,7 @@ def register(sub) -> argparse.ArgumentParser:
         help="run each device's share of a forward batch as lax.map over vmapped chunks of C "
         f"rollouts when it is larger (0: one vmap; default {DEFAULT_CHUNK})",
     )
-    p.add_argument(
-        "--engine",
-        choices=list(ENGINES),
-        default="vmap",
-        help="how a batch of rollouts is vectorised: vmap (batch axis first; fast to compile) "
-        "or batch_last (structure of arrays, one [B] array per component: faster per rollout "
-        "on CPU for large batches, ~1.5x the compile time; same values)",
-    )
+    add_engine_arg(p, "batches (per device call)")
     p.add_argument(
         "--preset",
         choices=list(PRESETS),

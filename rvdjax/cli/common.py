@@ -14,7 +14,7 @@ from rvdjax._errors import UserError
 from rvdjax.config import PRESETS, Scenario, preset
 from rvdjax.sim import distributed
 from rvdjax.sim.build import resolve_dtype
-from rvdjax.sim.devices import configure_cpu_devices
+from rvdjax.sim.devices import AUTO_MIN_BATCH, ENGINE_CHOICES, configure_cpu_devices
 
 __all__ = [
     "CLIError",
@@ -207,6 +207,20 @@ def prepare_outdir(path: str) -> str:
         raise CLIError(f"--out {path}: cannot create directory: {exc.strerror or exc}") from None
     _probe(path, f"--out {path}")
     return path
+
+
+def add_engine_arg(parser: argparse.ArgumentParser, batch: str) -> None:
+    """``--engine``: how a batch of rollouts is vectorised (``batch``: what a batch is)."""
+    parser.add_argument(
+        "--engine",
+        choices=list(ENGINE_CHOICES),
+        default="auto",
+        help="how a batch of rollouts is vectorised: vmap (batch axis first; fast to compile), "
+        "batch_last (structure of arrays, one [B] array per component: faster per rollout on "
+        "CPU for large batches, longer to compile) or auto (default: batch_last on CPU for "
+        f"{batch} of {AUTO_MIN_BATCH}+ rollouts, else vmap; the choice is printed and saved). "
+        "The values are the same either way, so a resume may switch",
+    )
 
 
 def add_device_args(parser: argparse.ArgumentParser, processes: bool = True) -> None:

@@ -7,6 +7,7 @@ import os
 
 from rvdjax.cli.common import (
     CLIError,
+    add_engine_arg,
     add_scenario_args,
     check_outdir,
     prepare_outdir,
@@ -82,6 +83,7 @@ def register(sub) -> argparse.ArgumentParser:
         action="store_true",
         help="skip the NN-SMC run without online adaptation",
     )
+    add_engine_arg(p, "batches (per jitted call)")
     p.set_defaults(func=run)
     return p
 
@@ -119,6 +121,7 @@ def run(args: argparse.Namespace) -> int:
         figures=not args.no_figures,
         ablation=not args.no_ablation,
         dispersed=args.dispersed,
+        engine=args.engine,
         log=lambda m: print(m, flush=True),
     )
     print("\n".join(compare.summary_lines(result)))

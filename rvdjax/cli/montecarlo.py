@@ -10,13 +10,13 @@ import jax
 from rvdjax.cli.common import (
     CLIError,
     add_device_args,
+    add_engine_arg,
     add_scenario_args,
     check_outdir,
     scenario_from_args,
     start_devices,
 )
 from rvdjax.control import networks
-from rvdjax.core.batching import ENGINES
 from rvdjax.sim.build import CONTROLLERS, resolve_dtype
 from rvdjax.studies.montecarlo import one_line, run_montecarlo
 
@@ -69,14 +69,7 @@ def register(sub) -> argparse.ArgumentParser:
         help="rollouts per jitted call and per stored chunk file; bounds the memory (default "
         "256); part of the configuration, so a resume or an extension needs the same value",
     )
-    p.add_argument(
-        "--engine",
-        choices=list(ENGINES),
-        default="vmap",
-        help="how a chunk's rollouts are vectorised: vmap (fast to compile) or batch_last "
-        "(structure of arrays: ~2.5x the rollouts/s on CPU for chunks of 1000+, ~1.5x the "
-        "compile time; the same values, so a resume may switch)",
-    )
+    add_engine_arg(p, "chunks (per jitted call, after padding to the device count)")
     p.add_argument("--quiet", action="store_true", help="no progress bar or messages")
     p.add_argument(
         "--out",

@@ -3,16 +3,8 @@ figures."""
 
 from __future__ import annotations
 
-import contextlib
-import math
-import os
 import time
 
-import jax
-import numpy as np
-
-from rvdjax._errors import UserError
-from rvdjax._version import __version__
 from rvdjax.cli.common import (
     add_scenario_args,
     check_dtype,
@@ -20,49 +12,10 @@ from rvdjax.cli.common import (
     load_scenario,
     prepare_outdir,
 )
-from rvdjax.io.atomic import atomic_write_json, atomic_write_npz
-from rvdjax.plots import FIGURES, save_all
-from rvdjax.plots.approach import approach_3d
-from rvdjax.plots.flight import flight_figure
-from rvdjax.sim import build, closed_loop, criteria, metrics, report
-from rvdjax.sim.closed_loop import TRAJECTORY_FIELDS
-from rvdjax.sim.resources import RECORD_VALUES, check_fits, trajectory_bytes
+from rvdjax.studies import simulate as study
+from rvdjax.studies.simulate import EXIT_RUNAWAY, RunawayError
 
-__all__ = [
-    "register",
-    "run",
-    "scenario_from_args",
-    "SLIDING_PHASE_NOTE",
-    "EXIT_RUNAWAY",
-    "APPROACH",
-    "FLIGHT",
-]
-
-#: The 3-D approach figure and the actuators-and-speeds figure.
-APPROACH = "approach_3d.png"
-FLIGHT = "flight.png"
-
-SLIDING_PHASE_NOTE = (
-    "reach_time_bound is the fixed-time bound of the reaching phase only (every s_i reaches 0 "
-    "within 1/(ks1 (1-l1)) + 1/(ks2 (l2-1)) in continuous time, Lemma 1 / docs/equations.md "
-    "C9); on s = 0 the sliding phase rho_dot = -G(rho)(k1 sig^l1(rho) + k2 sig^l2(rho)) "
-    "needs its own time, "
-    "so the pose errors settle later than reach_time. reach_time is measured on the sampled "
-    "s the controller computed from its (possibly noisy) measurement."
-)
-
-
-#: The rollout and the same rollout started on the surface (``criteria.with_surface_run``),
-#: and its metrics: jitted at module level (compiled once per static structure).
-_SIMULATE2 = jax.jit(jax.vmap(closed_loop.simulate, in_axes=(0, None)))
-_METRICS = jax.jit(metrics.metrics)
-
-#: Exit status of a rollout that ran away (non-finite, or beyond criteria.runaway_position).
-EXIT_RUNAWAY = 3
-
-
-def _fmt_time(x: float) -> str:
-    return "never" if not math.isfinite(x) else f"{x:.3g} s"
+__all__ = ["register", "run", "scenario_from_args", "EXIT_RUNAWAY", "RunawayError"]
 
 
 def register(sub) -> None:
@@ -148,119 +101,8 @@ def run(args) -> int:
     scn = scenario_from_args(args)
     check_dtype(scn)
     check_outdir(args.out)
-
-    sim = build.simulation(scn)
-    n_records = sim.n_steps // sim.save_every
-    check_fits(
-        trajectory_bytes(n_records, scn.sim.dtype, batch=2),
-        f"sim.horizon = {scn.sim.horizon:g} s at sim.dt = {scn.sim.dt:g} s ({sim.n_steps} "
-        f"control periods, {n_records} records of {RECORD_VALUES} values, twice: the run and "
-        "its noise-floor run)",
-        "use a shorter sim.horizon, a larger sim.dt or a larger sim.save_every",
+    _, lines = study.run(
+        scn, args.out, figures=not args.no_figures, prepare=prepare_outdir, t_start=t_start
     )
-    key = jax.random.key(scn.sim.seed)
-    pair = criteria.with_surface_run(sim)
-    t0 = time.perf_counter()
-    compiled = _SIMULATE2.lower(pair, key).compile()
-    t1 = time.perf_counter()
-    both = jax.block_until_ready(compiled(pair, key))
-    t2 = time.perf_counter()
-    traj = jax.tree.map(lambda a: a[0], both)
-    floor = criteria.noise_floor(jax.tree.map(lambda a: a[1], both))
-    band, band_how = criteria.reach_band(scn, floor)
-    away = report.runaway(traj, scn.criteria.runaway_position)
-    if away is not None:
-        value = "" if away.get("value") is None else f" ({away['value']:.3g} m)"
-        raise RunawayError(
-            f"the rollout ran away: {away['what']}{value} at t = {away['t']:.3g} s (criteria."
-            f"runaway_position = {scn.criteria.runaway_position:g} m); nothing was written. "
-            + _runaway_hint(scn)
-        )
-    bound = build.reach_time_bound(scn)
-    m = _METRICS(traj, build.criteria(scn), reach_band=band, reach_time_bound=bound).to_dict()
-    r = report.report(scn, sim, m, band, band_how, floor)
-
-    outdir = prepare_outdir(args.out)
-    arrays = {k: np.asarray(getattr(traj, k)) for k in TRAJECTORY_FIELDS}
-    atomic_write_npz(os.path.join(outdir, "trajectory.npz"), arrays)
-    scn.save(os.path.join(outdir, "config.toml"))
-    figures = []
-    if args.no_figures:
-        for name in (*FIGURES, APPROACH, FLIGHT):
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(os.path.join(outdir, name))
-    else:
-        note = report.criteria_note(scn.criteria, band)
-        figures = list(save_all(traj, outdir, reach_time_bound=bound, note=note))
-        port = np.asarray(scn.docking.target_port, float)
-        g, a, cr = scn.guidance, scn.actuators, scn.criteria
-        approach_3d(
-            arrays["rel_position"] + port,
-            os.path.join(outdir, APPROACH),
-            target_port=port,
-            title=f"approach of the chaser's docking port in the target frame\n{note}",
-            corridor=(g.corridor_half_angle_deg, g.keep_out_radius),
-        )
-        flight_figure(
-            arrays,
-            os.path.join(outdir, FLIGHT),
-            axis=port,
-            force_max=min(a.force_max, scn.controller.force_limit),
-            torque_max=min(a.torque_max, scn.controller.torque_limit),
-            wheel_capacity=a.wheel_capacity if a.torque_source == "wheels" else math.inf,
-            capture_speed=cr.capture_speed,
-            docking_time=m["docking_time"],
-            title=f"actuators and port speed (docking time marked)\n{note}",
-        )
-        figures += [APPROACH, FLIGHT]
-    t3 = time.perf_counter()
-
-    dt = float(scn.sim.dt)
-    summary = {
-        **m,
-        **r,
-        "sliding_phase_note": SLIDING_PHASE_NOTE,
-        "units": metrics.UNITS,
-        "horizon": sim.n_steps * dt,
-        "dt": dt,
-        "n_steps": sim.n_steps,
-        "n_samples": int(arrays["t"].shape[0]),
-        "save_every": scn.sim.save_every,
-        "dtype": scn.sim.dtype,
-        "mode": scn.sim.mode,
-        "solver": scn.sim.solver,
-        "substeps": scn.sim.substeps,
-        "seed": scn.sim.seed,
-        "compile_time_s": t1 - t0,
-        "run_time_s": t2 - t1,
-        "wall_time_s": t3 - t_start,
-        "device": str(jax.devices()[0]),
-        "rvdjax_version": __version__,
-        "files": ["trajectory.npz", "summary.json", "config.toml", *figures],
-    }
-    atomic_write_json(os.path.join(outdir, "summary.json"), summary)
-    lines = [
-        f"rvdjax simulate: {summary['horizon']:g} s ({sim.n_steps} periods of {dt:g} s, "
-        f"{scn.sim.dtype}, {scn.sim.mode}, {scn.sim.solver}), seed {scn.sim.seed}; wall "
-        f"{summary['wall_time_s']:.2f} s (compile {t1 - t0:.2f} s, run {t2 - t1:.2f} s)",
-        *report.summary_lines(scn, m, r),
-        f"  wrote {outdir}: " + ", ".join(summary["files"]),
-    ]
     print("\n".join(lines))
     return 0
-
-
-class RunawayError(UserError):
-    """The rollout ran away; ``rvdjax simulate`` exits with :data:`EXIT_RUNAWAY`."""
-
-    exit_status = EXIT_RUNAWAY
-
-
-def _runaway_hint(scn) -> str:
-    c = scn.controller
-    if math.isfinite(c.force_limit) and math.isfinite(c.torque_limit):
-        return "A smaller sim.dt or smaller reaching gains keep the sampled law stable."
-    return (
-        "Bound the commands (controller.force_limit, controller.torque_limit) or use a "
-        "smaller sim.dt: the sampled reaching law is stable only while dt ks2 |s|^(l2-1) < 2."
-    )

@@ -10,6 +10,7 @@ import jax
 from rvdjax.cli.common import (
     CLIError,
     add_device_args,
+    add_engine_arg,
     add_scenario_args,
     check_outdir,
     load_scenario,
@@ -80,6 +81,7 @@ def register(sub) -> argparse.ArgumentParser:
         metavar="DIR",
         help="output directory (required; rerun with the same arguments to resume)",
     )
+    add_engine_arg(p, "batches (per jitted call)")
     add_device_args(p)
     p.set_defaults(func=run, interrupted=lambda a: f"rerun the same command to resume from {a.out}")
     return p
@@ -106,6 +108,7 @@ def run(args: argparse.Namespace) -> int:
         steps=args.steps,
         max_steps=args.max_steps,
         quiet=args.quiet,
+        engine=args.engine,
     )
     if not args.quiet and jax.process_index() == 0:
         m = res.metrics

@@ -48,6 +48,7 @@ from rvdjax.core.dynamics import (
 )
 from rvdjax.core.integrate import make_solver
 from rvdjax.sim.closed_loop import Noise, Simulation
+from rvdjax.sim.dispersion import Dispersion
 from rvdjax.sim.metrics import Criteria
 
 __all__ = [
@@ -68,6 +69,8 @@ __all__ = [
     "noise",
     "simulation",
     "criteria",
+    "dispersion",
+    "periods",
     "horizon_steps",
     "reach_time_bound",
 ]
@@ -342,11 +345,45 @@ def criteria(scn: Scenario, dtype=None) -> Criteria:
     )
 
 
+def dispersion(scn: Scenario, dtype=None) -> Dispersion:
+    """The ``[dispersion]`` section, with ``[mismatch]``'s factors, as a ``Dispersion``
+    (``rvdjax.sim.dispersion``): a Gaussian pose's ``pose_std`` or ``pose_cov`` becomes its
+    factor ``L`` (``L L^T`` the covariance)."""
+    dtype = resolve_dtype(scn.sim.dtype) if dtype is None else dtype
+    d, mm = scn.dispersion, scn.mismatch
+    c = lambda x: _c(x, dtype)
+    if d.pose == "gaussian":
+        factor = np.diag(d.pose_std)
+    elif d.pose == "gaussian_cov":
+        factor = cov_factor(d.pose_cov)
+    else:
+        factor = np.zeros((6, 6))
+    return Dispersion(
+        pose_factor=c(factor),
+        pose_half_width=c(d.pose_half_width),
+        twist_std=c(d.twist_std),
+        mass_range=c([1.0 - d.mass_spread, 1.0 + d.mass_spread]),
+        inertia_range=c([1.0 - d.inertia_spread, 1.0 + d.inertia_spread]),
+        mass_factor=c(mm.mass_factor),
+        inertia_factor=c(mm.inertia_factor),
+        disturbance_scale=c(d.disturbance_scale),
+        disturbance_phase=c(d.disturbance_phase),
+        pose="gaussian" if d.pose.startswith("gaussian") else d.pose,
+        trajectory=d.trajectory,
+        trajectory_every=d.trajectory_every,
+    )
+
+
+def periods(horizon: float, dt: float, save_every: int = 1) -> int:
+    """Control periods of ``dt`` in ``horizon`` (s), at least one, rounded up to a whole
+    number of blocks of ``save_every``: the one rounding of a horizon."""
+    n = max(1, math.ceil(horizon / dt - 1e-9))
+    return save_every * math.ceil(n / save_every)
+
+
 def horizon_steps(scn: Scenario) -> int:
     """Control periods in the horizon, rounded up to a multiple of ``sim.save_every``."""
-    n = max(1, math.ceil(scn.sim.horizon / scn.sim.dt - 1e-9))
-    k = scn.sim.save_every
-    return k * math.ceil(n / k)
+    return periods(scn.sim.horizon, scn.sim.dt, scn.sim.save_every)
 
 
 def reach_time_bound(scn: Scenario) -> float:

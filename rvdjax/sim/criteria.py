@@ -16,22 +16,35 @@ sampled-data floor of the reaching law: below it the step ``dt ks1 |s|^l1`` of
 closer (it matters only without noise and disturbance). The same surface-started run gives
 the floor of the pose errors (RMS and 95th percentile of the port position and attitude
 errors), which is what the errors of a docked chaser settle to (:func:`noise_floor`).
+
+Everything here is a pure function of pytrees and arrays (no scenario): the resolved setup
+(``rvdjax.sim.setup``) runs the surface-started twin beside the rollout and calls these.
 """
 
 from __future__ import annotations
 
-from typing import Any
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
+from jaxtyping import Array, Float
 
-from rvdjax.config import Scenario
 from rvdjax.core.dynamics import RelativeState
-from rvdjax.sim.closed_loop import Simulation, Trajectory, simulate
+from rvdjax.sim.closed_loop import Simulation, Trajectory
 
-__all__ = ["on_surface", "with_surface_run", "noise_floor", "sampling_floor", "reach_band"]
+__all__ = [
+    "NOISE_FLOOR_SOURCE",
+    "on_surface",
+    "with_surface_run",
+    "noise_floor",
+    "sampling_floor",
+    "reach_band",
+]
+
+#: How a band derived from the noise floor was set (``reach_band_source`` of the summaries).
+NOISE_FLOOR_SOURCE = (
+    "the noise floor: max_t |s_true_i| of the same rollout started on the surface at the "
+    "docked state, at least the sampled reaching law's (dt ks1_i / 2)^(1/(1 - l1))"
+)
 
 
 def on_surface(sim: Simulation) -> Simulation:
@@ -54,50 +67,29 @@ def with_surface_run(sim: Simulation) -> Simulation:
     return jax.tree.map(lambda a, b: jnp.stack([a, b]), sim, on_surface(sim))
 
 
-#: One rollout started on the surface (module level: compiled once per structure).
-_SURFACE_RUN = jax.jit(lambda sim, key: simulate(on_surface(sim), key))
-
-
-def noise_floor(surface: Trajectory | None = None, *, sim=None, key=None) -> dict[str, Any]:
-    """The floor of a rollout started on the surface (module doc), as plain numbers.
-
-    Give the trajectory of that run (``surface``), or ``sim`` and ``key`` to run it here.
-    Returns ``s_band`` ``[6]`` (``max_t |s_true_i|``), the port position error's
+def noise_floor(surface: Trajectory) -> dict[str, Array]:
+    """The floor of a rollout started on the surface (module doc), of its trajectory
+    ``surface``. Pure; ``s_band`` ``[6]`` (``max_t |s_true_i|``), the port position error's
     ``position_rms``, ``position_p95`` (m) and the attitude error's ``attitude_rms``,
-    ``attitude_p95`` (rad) over the run.
-    """
-    if surface is None:
-        surface = _SURFACE_RUN(sim, key)
-    s = np.asarray(surface.s_true)
-    pos = np.linalg.norm(np.asarray(surface.rel_position), axis=-1)
-    att = np.asarray(surface.attitude_error)
+    ``attitude_p95`` (rad) over the run."""
+    pos = jnp.linalg.norm(surface.rel_position, axis=-1)
+    att = surface.attitude_error
     return {
-        "s_band": np.max(np.abs(s), axis=0).tolist(),
-        "position_rms": float(np.sqrt(np.mean(pos**2))),
-        "position_p95": float(np.percentile(pos, 95)),
-        "attitude_rms": float(np.sqrt(np.mean(att**2))),
-        "attitude_p95": float(np.percentile(att, 95)),
+        "s_band": jnp.max(jnp.abs(surface.s_true), axis=0),
+        "position_rms": jnp.sqrt(jnp.mean(pos**2)),
+        "position_p95": jnp.percentile(pos, 95),
+        "attitude_rms": jnp.sqrt(jnp.mean(att**2)),
+        "attitude_p95": jnp.percentile(att, 95),
     }
 
 
-def sampling_floor(scn: Scenario) -> np.ndarray:
-    """``(dt ks1_i / 2)^(1 / (1 - l1))`` ``[6]``: the closest a sampled reaching law can keep
-    ``|s_i|`` to 0 (module doc)."""
-    c = scn.controller
-    return (scn.sim.dt * np.asarray(c.ks1, float) / 2.0) ** (1.0 / (1.0 - c.l1))
+def sampling_floor(dt, ks1, l1) -> Float[Array, "6"]:
+    """``(dt ks1_i / 2)^(1 / (1 - l1))`` ``[6]``: the closest a sampled reaching law of
+    period ``dt`` (s) and gains ``ks1`` ``[6]``, ``l1`` can keep ``|s_i|`` to 0 (module doc)."""
+    return (dt * jnp.asarray(ks1) / 2.0) ** (1.0 / (1.0 - l1))
 
 
-def reach_band(scn: Scenario, floor: dict | None) -> tuple[np.ndarray, str]:
-    """``(band [6], how it was set)`` for ``scn``: ``criteria.reach_band`` if it is positive,
-    else the larger of the noise floor's ``s_band`` (``floor``, from :func:`noise_floor`) and
-    the sampling floor, per component."""
-    if scn.criteria.reach_band > 0:
-        return np.full(6, scn.criteria.reach_band), "criteria.reach_band"
-    if floor is None:
-        raise ValueError("criteria.reach_band = 0 needs the noise floor of the scenario")
-    band = np.maximum(np.asarray(floor["s_band"]), sampling_floor(scn))
-    how = (
-        "the noise floor: max_t |s_true_i| of the same rollout started on the surface at the "
-        "docked state, at least the sampled reaching law's (dt ks1_i / 2)^(1/(1 - l1))"
-    )
-    return band, how
+def reach_band(s_band: Float[Array, "6"], sampling: Float[Array, "6"]) -> Float[Array, "6"]:
+    """The band derived from the noise floor (module doc): per component, the larger of the
+    floor's ``s_band`` (:func:`noise_floor`) and the sampling floor (:func:`sampling_floor`)."""
+    return jnp.maximum(s_band, sampling)

@@ -4,7 +4,8 @@ XLA runs one CPU device on about one core, so a batch only uses every core of a 
 core is a device: :func:`configure_cpu_devices` sets that up before JAX's first operation
 (the command line does it, ``--cpu-devices``). :func:`batch_shardings` gives the
 ``NamedSharding`` pair (split along the batch axis, replicated) over a list of devices that
-Monte Carlo sweeps and the benchmarks both use.
+Monte Carlo sweeps and the benchmarks both use. :func:`choose_engine` resolves the
+``auto`` engine for a batch on those devices.
 """
 
 from __future__ import annotations
@@ -20,8 +21,18 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from rvdjax._errors import UserError
+from rvdjax.core.batching import ENGINES
 
-__all__ = ["DeviceError", "configure_cpu_devices", "batch_shardings", "padded_size", "BATCH_AXIS"]
+__all__ = [
+    "DeviceError",
+    "configure_cpu_devices",
+    "batch_shardings",
+    "padded_size",
+    "choose_engine",
+    "ENGINE_CHOICES",
+    "AUTO_MIN_BATCH",
+    "BATCH_AXIS",
+]
 
 #: Name of the mesh axis rollouts are split along.
 BATCH_AXIS = "batch"
@@ -68,3 +79,30 @@ def batch_shardings(devices: Sequence[Any]) -> tuple[NamedSharding, NamedShardin
     """``(split along the batch axis, replicated)`` over a 1-axis mesh of ``devices``."""
     mesh = Mesh(np.asarray(list(devices), dtype=object), (BATCH_AXIS,))
     return NamedSharding(mesh, P(BATCH_AXIS)), NamedSharding(mesh, P())
+
+
+#: The engines a command takes: ``auto`` and those of ``rvdjax.core.batching.ENGINES``.
+ENGINE_CHOICES = ("auto", *ENGINES)
+#: ``auto`` picks ``batch_last`` for batches (per jitted call) of at least this many rollouts
+#: on CPU devices: below a few hundred its longer compile outweighs its faster steps
+#: (``docs/performance.md``).
+AUTO_MIN_BATCH = 256
+
+
+def choose_engine(engine: str, batch: int, devices: Sequence[Any]) -> tuple[str, str]:
+    """``(engine, why)``: ``engine`` itself unless it is ``auto``, which is ``batch_last`` on
+    CPU devices for a ``batch`` of at least :data:`AUTO_MIN_BATCH` rollouts per call and
+    ``vmap`` elsewhere (small batches; accelerators, where ``batch_last`` is unmeasured).
+    The values are the same either way (``rvdjax.core.batching``)."""
+    if engine not in ENGINE_CHOICES:
+        raise DeviceError(
+            f"engine = {engine!r} is invalid: need one of {', '.join(ENGINE_CHOICES)}"
+        )
+    if engine != "auto":
+        return engine, "as asked"
+    platforms = sorted({d.platform for d in devices})
+    if platforms != ["cpu"]:
+        return "vmap", f"auto: {'/'.join(platforms)} devices"
+    if batch < AUTO_MIN_BATCH:
+        return "vmap", f"auto: batches of {batch} < {AUTO_MIN_BATCH} rollouts"
+    return "batch_last", f"auto: CPU, batches of {batch} >= {AUTO_MIN_BATCH} rollouts"

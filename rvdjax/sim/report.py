@@ -15,7 +15,6 @@ from typing import Any
 import numpy as np
 
 from rvdjax.config import Scenario
-from rvdjax.sim import build
 from rvdjax.sim.closed_loop import Trajectory
 
 __all__ = ["runaway", "report", "below_floor", "criteria_note", "summary_lines"]
@@ -73,15 +72,16 @@ def _limits_text(scn: Scenario, m: dict) -> str:
 
 
 def report(
-    scn: Scenario, sim, m: dict, band: np.ndarray, band_how: str, floor: dict | None
+    scn: Scenario, m: dict, band: np.ndarray, band_how: str, floor: dict | None
 ) -> dict[str, Any]:
     """The answers to the questions of the module doc, JSON-ready (``summary.json``).
 
-    ``m``: ``rvdjax.sim.metrics.metrics(...).to_dict()`` of the rollout (with ``band``);
-    ``floor``: ``rvdjax.sim.criteria.noise_floor`` of the run started on the surface.
+    ``m``: the metrics of the rollout as plain numbers (``rvdjax.sim.setup.rollout_metrics``,
+    with ``band`` and the reach-time bound); ``floor``: the noise floor of the run started on
+    the surface (``rvdjax.sim.setup.floor_to_host``).
     """
     cr = scn.criteria
-    bound = build.reach_time_bound(scn)
+    bound = m["reach_time_bound"]
     reach = m["reach_time"]
     reached = math.isfinite(reach) and reach <= bound
     docked_pos = m["final_position_error"] < cr.dock_position

@@ -18,7 +18,7 @@
    gains), ``trajectory_smc.npz``, ``trajectory_nn_smc.npz``, ``nn_checkpoint.npz``,
    ``config.toml``.
 
-Per-rollout metrics (:func:`rollout_metrics`; times are recorded sample times, settling
+Per-rollout metrics (:func:`comparison_metrics`; times are recorded sample times, settling
 times ``rvdjax.sim.metrics.settling_time``; the bands are the scenario's ``[criteria]``):
 
 * ``settling_time``: first time after which the port position error stays below
@@ -67,6 +67,7 @@ statistics go to ``metrics.json["dispersed"]``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import time
@@ -83,11 +84,10 @@ from rvdjax.control.nn_smc import NNSMC
 from rvdjax.io.atomic import atomic_write_json, atomic_write_npz
 from rvdjax.plots import save_all
 from rvdjax.plots.studies import gain_history
-from rvdjax.sim import build, closed_loop
 from rvdjax.sim.closed_loop import TRAJECTORY_FIELDS
-from rvdjax.sim.criteria import noise_floor, reach_band
 from rvdjax.sim.metrics import settling_time
 from rvdjax.sim.report import criteria_note
+from rvdjax.sim.setup import evaluate, floor_to_host, setup
 from rvdjax.studies import montecarlo, nn_training
 from rvdjax.studies.stats import LEVEL, N_BOOT, describe, paired, wilson_interval
 
@@ -96,7 +96,7 @@ __all__ = [
     "QUICK_N",
     "FULL_OVERRIDES",
     "METRICS",
-    "rollout_metrics",
+    "comparison_metrics",
     "claims",
     "run",
     "summary_lines",
@@ -144,43 +144,41 @@ LABELS = {"smc": "SMC", "nn_smc": "NN-SMC", "nn_smc_offline": "NN-SMC (offline g
 #: ``settling_time`` over the rows of ``err [n, N]`` (``t [N]`` shared).
 _settle = jax.vmap(settling_time, in_axes=(None, 0, None))
 
+#: What :func:`comparison_metrics` takes of ``rvdjax.sim.setup.rollout_metrics``.
+_SHARED = (
+    "settling_time",
+    "final_position_error",
+    "final_attitude_error",
+    "force_chattering",
+    "torque_chattering",
+    "delta_v",
+    "torque_impulse",
+    "max_force",
+    "max_torque",
+)
 
-def rollout_metrics(
-    traj: Mapping[str, Any] | Any,
+
+def comparison_metrics(
+    traj,
+    m: Mapping[str, Any],
     *,
-    settle_position: float,
-    settle_attitude: float,
     reach_band,
     chatter_start: float,
     tail_fraction: float = 0.25,
 ) -> dict[str, np.ndarray]:
-    """Per-rollout metrics (module doc) of a batch of trajectories (arrays ``[n, N, ...]``).
-
-    ``traj``: a batched ``Trajectory`` or a mapping with its fields (``s_true`` where it has
-    it, else ``s``); ``reach_band``: scalar or ``[6]`` (units of ``s``). Returns
-    ``{name: [n]}``.
-    """
-    g = (
-        (lambda k: np.asarray(traj[k]))
-        if isinstance(traj, Mapping)
-        else (lambda k: np.asarray(getattr(traj, k)))
-    )
+    """The metrics of :data:`METRICS` (module doc) of a batch of rollouts: those of
+    ``rvdjax.sim.setup.rollout_metrics`` (``m``, arrays ``[n]``) and, from the trajectories
+    ``traj`` (a batched ``Trajectory``, arrays ``[n, N, ...]``), the settling time of ``s``
+    (``reach_band``: scalar or ``[6]``, units of ``s``), the steady-state RMS errors over the
+    last ``tail_fraction`` of the horizon and the roughness after ``chatter_start`` (s).
+    Returns ``{name: [n]}``."""
+    g = lambda k: np.asarray(getattr(traj, k))
     t = g("t")
     t = t[0] if t.ndim == 2 else t
     dt = t[1] - t[0] if t.shape[0] > 1 else 0.0
-    t_ext = np.append(t, t[-1] + dt)
     pos = np.linalg.norm(g("rel_position"), axis=-1)
     att = g("attitude_error")
-    pos_f = np.linalg.norm(g("final_rel_position"), axis=-1)
-    att_f = g("final_attitude_error")
-    pos_x = np.concatenate([pos, pos_f[:, None]], axis=1)
-    att_x = np.concatenate([att, att_f[:, None]], axis=1)
-    settle = np.maximum(
-        np.asarray(_settle(t_ext, pos_x, settle_position)),
-        np.asarray(_settle(t_ext, att_x, settle_attitude)),
-    )
-    has_true = ("s_true" in traj) if isinstance(traj, Mapping) else hasattr(traj, "s_true")
-    s = g("s_true" if has_true else "s")
+    s = g("s_true")
     s_rel = np.max(np.abs(s) / np.broadcast_to(np.asarray(reach_band, float), (6,)), axis=-1)
     s_settle = np.asarray(_settle(t, s_rel, 1.0))
     tail = t >= t[-1] - tail_fraction * (t[-1] - t[0] + dt) + 0.5 * dt
@@ -196,22 +194,14 @@ def rollout_metrics(
                 np.mean(np.sum(ul * ul, -1), -1)
             )
 
-    rough = 0.5 * (roughness(g("force")) + roughness(g("torque")))
-    return {
-        "settling_time": settle,
-        "s_settling_time": s_settle,
-        "final_position_error": pos_f,
-        "final_attitude_error": att_f,
-        "ss_position_rms": np.sqrt(np.mean(pos[:, tail] ** 2, axis=1)),
-        "ss_attitude_rms": np.sqrt(np.mean(att[:, tail] ** 2, axis=1)),
-        "force_chattering": g("force_chattering"),
-        "torque_chattering": g("torque_chattering"),
-        "roughness": rough,
-        "delta_v": g("delta_v"),
-        "torque_impulse": g("torque_impulse"),
-        "max_force": np.max(np.linalg.norm(g("force"), axis=-1), axis=1),
-        "max_torque": np.max(np.linalg.norm(g("torque"), axis=-1), axis=1),
-    }
+    out = {k: np.asarray(m[k]) for k in _SHARED}
+    out.update(
+        s_settling_time=s_settle,
+        ss_position_rms=np.sqrt(np.mean(pos[:, tail] ** 2, axis=1)),
+        ss_attitude_rms=np.sqrt(np.mean(att[:, tail] ** 2, axis=1)),
+        roughness=0.5 * (roughness(g("force")) + roughness(g("torque"))),
+    )
+    return {k: out[k] for k in METRICS}
 
 
 def _verdict(diff: Mapping[str, Any]) -> str:
@@ -338,9 +328,6 @@ def claims(
 
 # ------------------------------------------------------------------------------- running
 
-#: ``jit(vmap(simulate))`` over keys (module level: compiled once per controller type).
-_BATCH = jax.jit(jax.vmap(closed_loop.simulate, in_axes=(None, 0)))
-
 
 def run(
     scn: Scenario,
@@ -355,6 +342,7 @@ def run(
     figures: bool = True,
     ablation: bool = True,
     dispersed: bool = False,
+    engine: str = "auto",
     log: Callable[[str], None] = lambda m: None,
 ) -> dict[str, Any]:
     """The compare experiment (module doc); returns the content of ``metrics.json``.
@@ -362,6 +350,7 @@ def run(
     ``scn``: the scenario, with the budget overrides already applied (:data:`QUICK_OVERRIDES`
     for ``quick``, :data:`FULL_OVERRIDES` for ``full``: the flags only label the result);
     ``nets``: the networks (loaded from ``nets_from``, say), else trained offline here.
+    ``engine``: how the dispersed sweep vectorises its chunks (``run_montecarlo``).
     """
     t_start = time.perf_counter()
     os.makedirs(out, exist_ok=True)
@@ -387,33 +376,26 @@ def run(
     networks.save(os.path.join(out, "nn_checkpoint.npz"), nets, meta={"scenario": scn.to_toml()})
     t_train = time.perf_counter() - t0
 
-    # 2. Monte Carlo over noise realisations, paired keys
-    bound = build.reach_time_bound(scn)
+    # 2. Monte Carlo over noise realisations, paired keys; one band for all controllers,
+    # the noise floor of the SMC run started on the surface
     cr = scn.criteria
     keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(np.arange(n))
-    sims = {
-        "smc": build.simulation(scn, warn=False),
-        "nn_smc": build.simulation(scn, *build.controller(scn, "nn_smc", nets=nets), warn=False),
-    }
+    smc = setup(scn, key=jax.random.key(seed))
+    same_band = lambda s: dataclasses.replace(
+        s, band=smc.band, floor=smc.floor, band_source=smc.band_source
+    )
+    setups = {"smc": smc, "nn_smc": same_band(setup(scn, "nn_smc", nets=nets))}
     if ablation:
-        offline = build.controller(scn, "nn_smc", nets=nets, online=False)
-        sims["nn_smc_offline"] = build.simulation(scn, *offline, warn=False)
-    floor = None
-    if cr.reach_band == 0:  # the noise floor of the SMC run started on the surface
-        floor = noise_floor(sim=sims["smc"], key=jax.random.key(seed))
-    band, band_how = reach_band(scn, floor)
+        setups["nn_smc_offline"] = same_band(setup(scn, "nn_smc", nets=nets, online=False))
+    bound = float(smc.reach_bound)
+    band, band_how, floor = np.asarray(smc.band, float), smc.band_source, floor_to_host(smc.floor)
     per, rep_traj, timing = {}, {}, {}
-    for name, sim in sims.items():
+    for name, s in setups.items():
         t1 = time.perf_counter()
-        tr = jax.block_until_ready(_BATCH(sim, keys))
+        ev = jax.block_until_ready(evaluate(s, keys, surface=False))
         timing[name] = time.perf_counter() - t1
-        per[name] = rollout_metrics(
-            tr,
-            settle_position=cr.settle_position,
-            settle_attitude=cr.settle_attitude,
-            reach_band=band,
-            chatter_start=bound,
-        )
+        tr = ev.trajectory
+        per[name] = comparison_metrics(tr, ev.metrics, reach_band=band, chatter_start=bound)
         rep_traj[name] = {k: np.asarray(getattr(tr, k)[0]) for k in TRAJECTORY_FIELDS}
         for k in ("final_rel_position", "final_attitude_error"):
             rep_traj[name][k] = np.asarray(getattr(tr, k)[0])
@@ -422,7 +404,7 @@ def run(
     stats = {
         name: {m: describe(v[m], ci=True, seed=seed) for m in METRICS} for name, v in per.items()
     }
-    t_end = float(sims["smc"].n_steps * scn.sim.dt)
+    t_end = smc.horizon
 
     def diff(a, b):
         return {
@@ -469,7 +451,7 @@ def run(
         "seed": seed,
         "below_requested_100_rollouts": n < 100,
         "noise": {"pose": scn.noise.pose, "twist": scn.noise.twist},
-        "horizon_s": float(sims["smc"].n_steps * scn.sim.dt),
+        "horizon_s": smc.horizon,
         "dt_s": scn.sim.dt,
         "criteria": {
             **cr.to_dict(),
@@ -478,7 +460,7 @@ def run(
             "reach_band_source": band_how,
             "noise_floor": floor,
             "reach_time_bound_s": bound,
-            "guaranteed_nn_reach_time_s": NNSMC.guaranteed_reach_time(sims["nn_smc"].params),
+            "guaranteed_nn_reach_time_s": NNSMC.guaranteed_reach_time(setups["nn_smc"].sim.params),
             "claim_time_s": CLAIM_TIME,
             "confidence_level": LEVEL,
             "bootstrap_resamples": N_BOOT,
@@ -503,7 +485,7 @@ def run(
         result["difference_nn_smc_offline_minus_smc"] = diffs_offline
     if dispersed:
         t1 = time.perf_counter()
-        result["dispersed"] = _dispersed(scn, nets, n, seed)
+        result["dispersed"] = _dispersed(scn, nets, n, seed, engine)
         result["timing_s"]["dispersed"] = time.perf_counter() - t1
         log(f"compare: dispersed Monte Carlo ({n} each) in {time.perf_counter() - t1:.1f} s")
         result["timing_s"]["total"] = time.perf_counter() - t_start
@@ -523,20 +505,27 @@ DISPERSED_METRICS = (
 )
 
 
-def _dispersed(scn: Scenario, nets, n: int, seed: int) -> dict[str, Any]:
+def _dispersed(scn: Scenario, nets, n: int, seed: int, engine: str) -> dict[str, Any]:
     """Both controllers through ``rvdjax.studies.montecarlo.run_montecarlo`` (its
     ``[dispersion]`` draws, identical per rollout index for both: paired); statistics as in
     the main run."""
+    setups = {c: setup(scn, c, nets=nets) for c in ("smc", "nn_smc")}
     res = {
         c: montecarlo.run_montecarlo(
-            scn, n, seed=seed, chunk_size=n, controller=c, nets=nets, quiet=True, progress=False
+            setups[c],
+            n,
+            seed=seed,
+            chunk_size=n,
+            quiet=True,
+            progress=False,
+            engine=engine,
         )
-        for c in ("smc", "nn_smc")
+        for c in setups
     }
     per = {
         c: {m: np.asarray(r.metrics[m], float) for m in DISPERSED_METRICS} for c, r in res.items()
     }
-    horizon = build.horizon_steps(scn) * scn.sim.dt
+    horizon = setups["smc"].horizon
     return {
         "engine": "rvdjax.studies.montecarlo.run_montecarlo (controller 'smc' and 'nn_smc')",
         "criterion": res["smc"].summary["criterion"],

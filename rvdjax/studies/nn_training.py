@@ -56,6 +56,7 @@ from rvdjax.control.smc import reaching_law
 from rvdjax.core import lie
 from rvdjax.core.dynamics import PlantState, RelativeState
 from rvdjax.sim import build, closed_loop
+from rvdjax.sim.setup import setup
 
 __all__ = [
     "scenario_b",
@@ -180,7 +181,7 @@ def collect(scn: Scenario, n_per_scenario: int, key, *, scenarios=("A", "B")) ->
     P = cfg.period_steps
     dtype = build.resolve_dtype(scn.sim.dtype)
     # every period recorded (the ticks and the periods between them), whatever sim.save_every
-    sim = build.simulation(scn.replace(sim={"save_every": 1}), warn=False)
+    sim = setup(scn.replace(sim={"save_every": 1})).sim
     if sim.n_steps // P < 4:
         raise ValueError(
             f"sim.horizon / sim.dt = {sim.n_steps} control periods give "
@@ -188,8 +189,8 @@ def collect(scn: Scenario, n_per_scenario: int, key, *, scenarios=("A", "B")) ->
         )
     names = list(scenarios)
     x0s = {
-        "A": build.initial_state(scn, dtype).rel,
-        "B": build.initial_state(scenario_b(scn), dtype).rel,
+        "A": sim.x0.rel,
+        "B": setup(scenario_b(scn)).sim.x0.rel,
     }
     R = n_per_scenario * len(names)
     rels = jax.tree.map(
@@ -529,9 +530,9 @@ def gradient_agreement(
     scn1 = scn.with_overrides(["nn.gain_spread=1.0"])
     ds = collect(scn1, n_rollouts, jax.random.key(seed), scenarios=("A",))
     smp = samples(ds, nets.scales)
-    sim_tick = build.simulation(
-        scn1.with_overrides([f"sim.horizon={P * scn.sim.dt!r}", "sim.save_every=1"]), warn=False
-    )
+    sim_tick = setup(
+        scn1.with_overrides([f"sim.horizon={P * scn.sim.dt!r}", "sim.save_every=1"])
+    ).sim
     g = sim_tick.params.gains
     ks0 = jnp.concatenate([g.ks1, g.ks2])
     R, T = smp["x"].shape[:2]

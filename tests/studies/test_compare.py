@@ -2,6 +2,7 @@
 
 import json
 import math
+import types
 
 import jax
 import numpy as np
@@ -62,37 +63,35 @@ def _traj(n=3, N=400, dt=0.01, seed=0):
     }
 
 
-def test_rollout_metrics_definitions():
-    tr = _traj()
+def test_comparison_metrics_definitions():
+    """Its own metrics against loop and NumPy oracles; the shared ones (settling time, final
+    errors, chattering, effort: ``sim.setup.rollout_metrics``, tested in tests/sim) are
+    passed through."""
+    tr = types.SimpleNamespace(**_traj())
     band = np.array([0.1, 0.1, 0.1, 0.3, 0.3, 0.3])  # rad/s, m/s: per component
-    m = compare.rollout_metrics(
-        tr, settle_position=0.1, settle_attitude=0.05, reach_band=band, chatter_start=1.0
-    )
+    rng = np.random.default_rng(1)
+    shared = {k: rng.uniform(size=3) for k in compare._SHARED}
+    m = compare.comparison_metrics(tr, shared, reach_band=band, chatter_start=1.0)
     assert set(m) == set(compare.METRICS)
     assert all(v.shape == (3,) for v in m.values())
-    t = tr["t"][0]
-    pos = np.linalg.norm(tr["rel_position"], axis=-1)
+    for k in compare._SHARED:
+        np.testing.assert_array_equal(m[k], shared[k])
+    t = tr.t[0]
+    pos = np.linalg.norm(tr.rel_position, axis=-1)
     for i in range(3):
-        ts = max(
-            _brute_settle(np.append(t, t[-1] + 0.01), np.append(pos[i], 0.0), 0.1),
-            _brute_settle(np.append(t, t[-1] + 0.01), np.append(tr["attitude_error"][i], 0), 0.05),
-        )
-        assert m["settling_time"][i] == pytest.approx(ts)
         # on the true-state s, each component against its own band
-        reach = _brute_settle(t, (np.abs(tr["s_true"][i]) / band).max(-1), 1.0)
+        reach = _brute_settle(t, (np.abs(tr.s_true[i]) / band).max(-1), 1.0)
         assert m["s_settling_time"][i] == pytest.approx(reach)
         tail = t >= 3.0 - 1e-9  # last quarter of 4 s
         assert m["ss_position_rms"][i] == pytest.approx(np.sqrt(np.mean(pos[i, tail] ** 2)))
+        att = tr.attitude_error[i, tail]
+        assert m["ss_attitude_rms"][i] == pytest.approx(np.sqrt(np.mean(att**2)))
     # roughness: ~sqrt(2) for white-noise control, 0 for a constant one
     np.testing.assert_allclose(m["roughness"], np.sqrt(2.0), rtol=0.1)
-    tr["force"] = np.ones_like(tr["force"]) * 3.0
-    tr["torque"] = np.ones_like(tr["torque"])
-    m = compare.rollout_metrics(
-        tr, settle_position=0.1, settle_attitude=0.05, reach_band=band, chatter_start=1.0
-    )
+    tr.force = np.ones_like(tr.force) * 3.0
+    tr.torque = np.ones_like(tr.torque)
+    m = compare.comparison_metrics(tr, shared, reach_band=band, chatter_start=1.0)
     np.testing.assert_array_equal(m["roughness"], 0.0)
-    assert np.array_equal(m["force_chattering"], tr["force_chattering"])
-    np.testing.assert_allclose(m["max_force"], np.sqrt(27.0))
 
 
 def _per(shift, n=60, seed=2):

@@ -25,7 +25,7 @@ import scipy.linalg as sla
 from rvdjax import build, cli, closed_loop, montecarlo
 from rvdjax.config import ConfigError, CriteriaConfig, Scenario
 from rvdjax.core.dynamics import RelativeState, RigidBody
-from rvdjax.studies.dispersion import disperse
+from rvdjax.sim.dispersion import disperse, draws
 
 TINY = [
     "sim.horizon=2.0",
@@ -116,7 +116,8 @@ def test_dispersion_section_defaults_validation_round_trip():
 
 
 def test_draws_follow_their_distributions():
-    """make_draws for every pose mode (eager vmap: the op caches are shared by the modes)."""
+    """dispersion.draws for every pose mode (eager vmap: the op caches are shared by the
+    modes)."""
     idx = jnp.arange(4000)
     cov = np.zeros((6, 6))
     cov[2, 2], cov[3, 3] = 0.04, 1.0
@@ -134,8 +135,8 @@ def test_draws_follow_their_distributions():
         ),
     }
     for mode, scn in modes.items():
-        f = montecarlo.make_draws(scn)
-        dr = jax.vmap(lambda i, f=f: f(montecarlo.rollout_key(7, i)))(idx)
+        dd = build.dispersion(scn)
+        dr = jax.vmap(lambda i, dd=dd: draws(dd, montecarlo.rollout_key(7, i)))(idx)
         xi = np.asarray(dr["pose_xi"])
         d = scn.dispersion
         if mode == "gaussian":
@@ -169,7 +170,8 @@ def test_antithetic_draws_mirror_every_draw():
     each uniform draw about the middle of its range; sign = +1 is the rollout itself,
     bitwise."""
     scn = Scenario.paper().replace(dispersion={"mass_spread": 0.1, "disturbance_phase": (0.5, 2.0)})
-    f = montecarlo.make_draws(scn)
+    dd = build.dispersion(scn)
+    f = lambda k, sign=1.0: draws(dd, k, sign)
     keys = jax.vmap(lambda i: montecarlo.rollout_key(5, i))(jnp.arange(64))
     plain = jax.vmap(f)(keys)
     plus = jax.vmap(lambda k: f(k, 1.0))(keys)
@@ -193,11 +195,11 @@ def test_antithetic_draws_mirror_every_draw():
     )
     sim = build.simulation(scn, warn=False)
     one = jax.tree.map(lambda x: x[0], minus)
-    mirrored = disperse(sim, one, d)
+    mirrored = disperse(sim, one, dd)
     np.testing.assert_array_equal(
         np.asarray(mirrored.noise.pose_factor), -np.asarray(sim.noise.pose_factor)
     )
-    same = disperse(sim, jax.tree.map(lambda x: x[0], plain), d)
+    same = disperse(sim, jax.tree.map(lambda x: x[0], plain), dd)
     np.testing.assert_array_equal(
         np.asarray(same.noise.pose_factor), np.asarray(sim.noise.pose_factor)
     )

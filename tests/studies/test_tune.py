@@ -7,6 +7,7 @@ rollouts (same draws), an uninterrupted run (resume), a quadratic with a known m
 compiles once per worker.
 """
 
+import dataclasses
 import json
 import math
 
@@ -23,6 +24,7 @@ from rvdjax.config import ConfigError, Scenario, TuneConfig
 from rvdjax.control import networks
 from rvdjax.control.smc import SMCGains
 from rvdjax.io import checkpoint
+from rvdjax.sim.setup import setup
 from rvdjax.studies.tune.loop import GradientRun
 
 # 1 s horizon; reaching gains 5 so that the chattering window (after the fixed-time bound,
@@ -191,9 +193,9 @@ def test_rollouts_and_objective_match_the_monte_carlo_sweep():
     seed = 5
     ev = tune.evaluate(problem, theta, seed, 2)
     scn_mc = SCN.with_overrides(["dispersion.trajectory_every=1"])  # store every sample
-    ro = jax.jit(jax.vmap(montecarlo.make_rollout(scn_mc), in_axes=(None, None, None, 0)))
-    band = jnp.full(6, 0.1)
-    mc = jax.device_get(ro(build.simulation(scn_mc, warn=False), band, jax.random.key(seed), IDX))
+    ro = jax.jit(jax.vmap(montecarlo.rollout, in_axes=(None, None, 0)))
+    s_mc = dataclasses.replace(setup(scn_mc), band=jnp.full(6, 0.1)).traceable()
+    mc = jax.device_get(ro(s_mc, jax.random.key(seed), IDX))
     for k in ("final_rel_position", "final_rho", "final_sigma", "delta_v", "torque_impulse"):
         np.testing.assert_allclose(ev[k], mc[k], rtol=1e-12, atol=1e-12, err_msg=k)
     for k in ("force_chattering", "torque_chattering"):  # N/s and N m/s: separate terms

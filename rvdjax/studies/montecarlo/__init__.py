@@ -2,7 +2,7 @@
 
 A sweep runs ``n`` closed-loop rollouts of a scenario, each with its own draw of the
 ``[dispersion]`` section (initial pose and twist, controller model mismatch, disturbance
-amplitude and phase; ``rvdjax.studies.dispersion``) and its own measurement noise
+amplitude and phase; ``rvdjax.sim.dispersion``) and its own measurement noise
 (``[noise]``), and summarises them as distributions::
 
     from rvdjax import Scenario, montecarlo
@@ -17,7 +17,7 @@ or ``rvdjax montecarlo --n 1000 --out runs/paper [--config F] [--set sec.key=val
 * ``run``: ``run_montecarlo`` and reading a finished sweep back.
 """
 
-from rvdjax.studies.dispersion import make_draws, rollout_key
+from rvdjax.sim.dispersion import draws, rollout_key
 from rvdjax.studies.montecarlo.rollout import (
     FINAL_STATE,
     FINITE_KEYS,
@@ -25,8 +25,7 @@ from rvdjax.studies.montecarlo.rollout import (
     STAT_METRICS,
     STORED_TRAJECTORY_KEYS,
     TIME_METRICS,
-    make_rollout,
-    rollout_metrics,
+    rollout,
     rollout_outputs,
     trajectory_times,
 )
@@ -52,10 +51,9 @@ from rvdjax.studies.stats import PERCENTILES
 __all__ = [
     "MonteCarloError",
     "MonteCarloResult",
-    "make_draws",
-    "make_rollout",
+    "draws",
+    "rollout",
     "rollout_key",
-    "rollout_metrics",
     "rollout_outputs",
     "config_hash",
     "controller_fingerprint",

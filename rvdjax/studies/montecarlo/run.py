@@ -37,7 +37,6 @@ from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from rvdjax._version import __version__
@@ -48,12 +47,12 @@ from rvdjax.control.smc import sliding_time_bound
 from rvdjax.io.atomic import atomic_write, atomic_write_json, atomic_write_npz
 from rvdjax.plots.approach import approach_3d
 from rvdjax.plots.studies import montecarlo_figures
-from rvdjax.sim import build
-from rvdjax.sim.criteria import noise_floor, reach_band
-from rvdjax.sim.devices import padded_size
+from rvdjax.sim.build import CONTROLLERS, periods
+from rvdjax.sim.devices import choose_engine, padded_size
 from rvdjax.sim.distributed import barrier
 from rvdjax.sim.report import criteria_note
 from rvdjax.sim.resources import RECORD_VALUES, check_fits, trajectory_bytes
+from rvdjax.sim.setup import Setup, floor_to_host, record_times, setup, with_band
 from rvdjax.studies.montecarlo import store
 from rvdjax.studies.montecarlo.rollout import (
     STORED_TRAJECTORY_KEYS,
@@ -125,7 +124,7 @@ _ROLLOUT_VALUES = 128
 APPROACH_PATHS = 200
 
 
-def _check_resources(scn: Scenario, sim, n: int, n_chunks: int, chunk_size: int, padded: int):
+def _check_resources(s: Setup, n: int, n_chunks: int, chunk_size: int, padded: int):
     """Refuse, before anything is compiled or written, a sweep that cannot fit: too many
     chunks, a chunk whose trajectories exceed the memory, or results that do."""
     if n_chunks > MAX_CHUNKS:
@@ -133,17 +132,18 @@ def _check_resources(scn: Scenario, sim, n: int, n_chunks: int, chunk_size: int,
             f"--n {n} in chunks of --chunk-size {chunk_size} makes {n_chunks} chunks, more than "
             f"{MAX_CHUNKS}: use --chunk-size {math.ceil(n / MAX_CHUNKS)} or more"
         )
+    sim, cfg = s.sim, s.scenario.sim
     n_records = sim.n_steps // sim.save_every
     check_fits(
-        trajectory_bytes(n_records, scn.sim.dtype, batch=padded),
+        trajectory_bytes(n_records, cfg.dtype, batch=padded),
         f"a chunk of {padded} rollouts of {n_records} records of {RECORD_VALUES} values "
-        f"(--chunk-size {chunk_size}, sim.horizon = {scn.sim.horizon:g} s, sim.dt = "
-        f"{scn.sim.dt:g} s, sim.save_every = {scn.sim.save_every})",
+        f"(--chunk-size {chunk_size}, sim.horizon = {cfg.horizon:g} s, sim.dt = "
+        f"{cfg.dt:g} s, sim.save_every = {sim.save_every})",
         "use a smaller --chunk-size, a shorter sim.horizon or a larger sim.save_every",
     )
     kept = _ROLLOUT_VALUES
-    if scn.dispersion.trajectory:
-        m = len(range(0, n_records, scn.dispersion.trajectory_every))
+    if s.dispersion.trajectory:
+        m = len(range(0, n_records, s.dispersion.trajectory_every))
         kept += m * (3 + 1 + 6 + 6 + 2)  # traj_*, and two envelope histories
     check_fits(
         n * kept * np.dtype(np.float64).itemsize,
@@ -152,45 +152,49 @@ def _check_resources(scn: Scenario, sim, n: int, n_chunks: int, chunk_size: int,
     )
 
 
-def _controller(scn, controller, nets) -> tuple[str, Controller, Any]:
-    """``(name, controller, params)`` from a name of ``build.CONTROLLERS`` or a pair."""
-    if isinstance(controller, str):
-        ctrl, params = build.controller(scn, controller, nets=nets)
-        return controller, ctrl, params
-    ctrl, params = controller
-    if not isinstance(ctrl, Controller):
+def _setup(scn_or_setup, controller, nets) -> Setup:
+    """The sweep's setup: the one given, or that of a scenario with ``controller``."""
+    if isinstance(scn_or_setup, Setup):
+        if controller != "smc" or nets is not None:
+            raise MonteCarloError("controller and nets are the setup's: give them to sim.setup")
+        return scn_or_setup
+    if not isinstance(controller, str) and not (
+        isinstance(controller, tuple)
+        and len(controller) == 2
+        and isinstance(controller[0], Controller)
+    ):
         raise MonteCarloError(
             f"controller = {controller!r} is invalid: need a name of "
-            f"{', '.join(sorted(build.CONTROLLERS))} or a (Controller, params) pair"
+            f"{', '.join(sorted(CONTROLLERS))} or a (Controller, params) pair"
         )
-    return type(ctrl).__qualname__, ctrl, params
+    return setup(scn_or_setup, controller, nets=nets)
 
 
 def controller_fingerprint(
     scn: Scenario, controller: str | tuple[Controller, Any] = "smc", nets: Networks | None = None
 ) -> str:
-    """sha256 of what the controller is for this scenario (``store.fingerprint``): its class,
-    its primitive static fields and every array of its parameters (e.g. network weights)."""
-    _, ctrl, params = _controller(scn, controller, nets)
-    return store.fingerprint(ctrl, params)
+    """sha256 of what the controller is for this scenario (``sim.setup.fingerprint``): its
+    class, its primitive static fields and every array of its parameters (e.g. network
+    weights)."""
+    return _setup(scn, controller, nets).fingerprint
 
 
 def config_hash(
-    scn: Scenario,
+    scn: Scenario | Setup,
     seed: int,
     chunk_size: int,
     controller: str | tuple[Controller, Any] = "smc",
     nets: Networks | None = None,
 ) -> str:
-    """The configuration hash of a sweep (``manifest.json``): sha256 of the resolved scenario
-    TOML, the seed and chunk size, the controller's name and :func:`controller_fingerprint`
-    (not ``n``: the same command with a larger ``n`` extends the sweep)."""
-    name, ctrl, params = _controller(scn, controller, nets)
-    return store.sweep_hash(scn, seed, chunk_size, name, store.fingerprint(ctrl, params))
+    """The configuration hash of a sweep (``manifest.json``): sha256 of the resolved scenario's
+    values, the seed and chunk size, the controller's name and fingerprint (not ``n``: the
+    same command with a larger ``n`` extends the sweep)."""
+    s = _setup(scn, controller, nets)
+    return store.sweep_hash(s.scenario, seed, chunk_size, s.controller, s.fingerprint)
 
 
 def run_montecarlo(
-    scn: Scenario,
+    scn: Scenario | Setup,
     n: int,
     *,
     seed: int = 0,
@@ -202,12 +206,13 @@ def run_montecarlo(
     progress: bool = True,
     devices: Sequence[Any] | None = None,
     on_chunk: Callable[[int, int], None] | None = None,
-    engine: str = "vmap",
+    engine: str = "auto",
 ) -> MonteCarloResult:
     """Run (or resume) a sweep of ``n`` rollouts (``rvdjax.studies.montecarlo``).
 
     Args:
-        scn: the scenario, including its ``[dispersion]`` section.
+        scn: the scenario, including its ``[dispersion]`` section, or its resolved setup
+            (``rvdjax.sim.setup.setup``; then ``controller`` and ``nets`` are its own).
         n: number of rollouts; ``seed``: base seed (rollout i uses ``rollout_key(seed, i)``).
         chunk_size: rollouts per jitted call and per stored chunk (bounds the memory).
         out: directory to store and resume from; None keeps everything in memory (and
@@ -219,23 +224,24 @@ def run_montecarlo(
         on_chunk: called as ``on_chunk(chunk_index, rollouts_done)`` after each chunk is
             stored (a hook for tests and tools; an exception raised there stops the sweep
             with every stored chunk kept).
-        engine: how a chunk's rollouts are vectorised, ``vmap`` or ``batch_last``
-            (``rvdjax.core.batching.ENGINES``: the same values, so not part of the sweep's
-            configuration; ``batch_last`` is faster per rollout on CPU for chunks of
-            hundreds of rollouts and more, and takes longer to compile).
+        engine: how a chunk's rollouts are vectorised: ``auto`` (default:
+            ``rvdjax.sim.devices.choose_engine``), ``vmap`` or ``batch_last`` (the same
+            values, so not part of the sweep's configuration; ``batch_last`` is faster per
+            rollout on CPU for chunks of hundreds of rollouts and more, and takes longer to
+            compile). The choice is logged and saved in ``summary.json``.
 
     Returns:
         a :class:`MonteCarloResult` (on multi-host runs, every process gets it after the
         final barrier, read back from ``out``).
     """
     _check_args(n, seed, chunk_size)
-    name, ctrl, params = _controller(scn, controller, nets)
-    sim = build.simulation(scn, ctrl, params, warn=False)
+    s = _setup(scn, controller, nets)
+    scn, name, fp = s.scenario, s.controller, s.fingerprint
     devices = list(jax.local_devices() if devices is None else devices)
     n_chunks = math.ceil(n / chunk_size)
     padded = padded_size(min(chunk_size, n), len(devices))  # rows of one jitted call
-    _check_resources(scn, sim, n, n_chunks, chunk_size, padded)
-    fp = store.fingerprint(ctrl, params)
+    _check_resources(s, n, n_chunks, chunk_size, padded)
+    engine, engine_why = choose_engine(engine, padded, devices)
     chash = store.sweep_hash(scn, seed, chunk_size, name, fp)
     pidx, pcount = jax.process_index(), jax.process_count()
     if out is None:  # in memory: this process runs every chunk
@@ -292,13 +298,10 @@ def run_montecarlo(
     todo = [c for c in owned if c not in done]
     total = sum(bounds[c][1] - bounds[c][0] for c in owned)
     initial = sum(bounds[c][1] - bounds[c][0] for c in done)
-    run = runner(scn, devices, engine) if todo else None
+    log(quiet, f"montecarlo: engine {engine} ({engine_why})")
+    run = runner(devices, engine) if todo else None
     base_key = jax.random.key(seed)
-    floor = None
-    if scn.criteria.reach_band == 0:  # the noise floor: the nominal rollout on the surface
-        floor = noise_floor(sim=sim, key=base_key)
-    band_np, band_how = reach_band(scn, floor)
-    band = jnp.asarray(band_np, sim.dt.dtype)
+    s = with_band(s, base_key)  # the noise floor: the nominal rollout on the surface
     bar = progress_bar(
         total, initial, progress and not quiet, desc="montecarlo", unit="rollout", smoothing=0.3
     )
@@ -307,7 +310,7 @@ def run_montecarlo(
     try:
         for c in todo:
             lo, hi = bounds[c]
-            res = run_chunk(run, sim, band, base_key, lo, hi, padded)
+            res = run_chunk(run, s, base_key, lo, hi, padded)
             if outdir is not None:
                 store.save_chunk(outdir / store.chunk_name(c), res, chash, c)
                 if pidx == 0:
@@ -329,8 +332,10 @@ def run_montecarlo(
         "this_session_rollouts_per_s": computed / wall if computed and wall > 0 else None,
         "devices": [str(dv) for dv in devices],
         "process_count": pcount,
+        "engine": engine,
+        "engine_choice": engine_why,
     }
-    info = (scn, n, seed, chunk_size, name, chash, band_np, band_how, floor)
+    info = (s, n, seed, chunk_size, chash)
     if outdir is None:
         return _finalize(info, (memory[c] for c in range(n_chunks)), None, timing)
     barrier("rvdjax.montecarlo.done")
@@ -349,8 +354,9 @@ def run_montecarlo(
 
 def _finalize(info, chunks, outdir, timing) -> MonteCarloResult:
     """Concatenate chunks (streaming), compute statistics, write results, summary and plots."""
-    scn, n, seed, chunk_size, controller, chash, band, band_how, floor = info
-    d = scn.dispersion
+    s, n, seed, chunk_size, chash = info
+    scn, d = s.scenario, s.dispersion
+    band = np.asarray(s.band, float)
     parts: dict[str, list[np.ndarray]] = {}
     traj: dict[str, list[np.ndarray]] = {}
     pos_hist: list[np.ndarray] = []
@@ -376,22 +382,22 @@ def _finalize(info, chunks, outdir, timing) -> MonteCarloResult:
         "config_hash": chash,
         "seed": seed,
         "chunk_size": chunk_size,
-        "controller": controller,
-        "reaching_time_bound_s": build.reach_time_bound(scn),
+        "controller": s.controller,
+        "reaching_time_bound_s": float(s.reach_bound),
         "sliding_time_bound_s_G_identity": float(sliding_time_bound(c.k1, c.k2, c.l1, c.l2)),
-        "reach_band": [float(b) for b in band],
-        "reach_band_source": band_how,
-        "noise_floor_nominal": floor,
+        "reach_band": band.tolist(),
+        "reach_band_source": s.band_source,
+        "noise_floor_nominal": floor_to_host(s.floor),
         "timing": timing,
     }
     summary = summarize(metrics, scn.criteria, extra=extra)
     env = None
     if d.trajectory:
-        t = trajectory_times(scn)
+        t = trajectory_times(s)
         env = envelope(t, np.concatenate(pos_hist), np.concatenate(att_hist), ~classes["failed"])
     trajectory = None
     if outdir is None and d.trajectory:
-        trajectory = {"t": trajectory_times(scn), **{k: np.concatenate(v) for k, v in traj.items()}}
+        trajectory = {"t": trajectory_times(s), **{k: np.concatenate(v) for k, v in traj.items()}}
     causes = failure_causes(metrics, classes, scn.criteria)
     metrics.update(classes)
     result = MonteCarloResult(
@@ -399,7 +405,7 @@ def _finalize(info, chunks, outdir, timing) -> MonteCarloResult:
         n=n,
         seed=seed,
         chunk_size=chunk_size,
-        controller=controller,
+        controller=s.controller,
         config_hash=chash,
         metrics=metrics,
         classes=classes,
@@ -497,4 +503,10 @@ def load_trajectories(out: str | os.PathLike[str]) -> dict[str, np.ndarray]:
         )
         for k in STORED_TRAJECTORY_KEYS:
             parts[k].append(data[k])
-    return {"t": trajectory_times(scn), **{k: np.concatenate(v) for k, v in parts.items()}}
+    t = record_times(
+        periods(scn.sim.horizon, scn.sim.dt, scn.sim.save_every),
+        scn.sim.save_every,
+        scn.sim.dt,
+        scn.dispersion.trajectory_every,
+    )
+    return {"t": t, **{k: np.concatenate(v) for k, v in parts.items()}}

@@ -3,15 +3,14 @@
 Layout of ``out/``: ``chunk_NNNNN.npz`` per chunk (``rvdjax.io.checkpoint``: per-rollout
 arrays in rollout order, the config hash and chunk bounds in the header), each written
 atomically; ``manifest.json`` (config hash = sha256 of the resolved scenario's values, ``n``,
-``seed``, chunk size, controller name and its :func:`fingerprint`; the chunk list,
-their sha256 and the status) and ``scenario.toml``. Once complete: ``results.npz``,
+``seed``, chunk size, controller name and its fingerprint (``rvdjax.sim.setup.fingerprint``);
+the chunk list, their sha256 and the status) and ``scenario.toml``. Once complete: ``results.npz``,
 ``envelope.npz``, ``summary.json`` and the plots. A directory made with another configuration
 (or a non-empty directory that is not a sweep) is an error, never overwritten.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import os
@@ -31,7 +30,6 @@ __all__ = [
     "FORMAT_VERSION",
     "CHUNK_FORMAT",
     "MonteCarloError",
-    "fingerprint",
     "sweep_hash",
     "chunk_name",
     "save_chunk",
@@ -53,23 +51,11 @@ class MonteCarloError(UserError, RuntimeError):
     """A sweep that cannot run as asked (e.g. an output directory of another configuration)."""
 
 
-def fingerprint(controller, params) -> str:
-    """sha256 of a controller: its class, its primitive static fields and every array of its
-    parameters (e.g. network weights), so the same name with other weights is another
-    configuration."""
-    h = hashlib.sha256(type(controller).__qualname__.encode("utf-8"))
-    if dataclasses.is_dataclass(controller):
-        for f in dataclasses.fields(controller):
-            v = getattr(controller, f.name, None)
-            if isinstance(v, bool | int | float | str):
-                h.update(f"{f.name}={v!r};".encode())
-    return checkpoint.digest(params, h).hexdigest()
-
-
 def sweep_hash(scn: Scenario, seed: int, chunk_size: int, name: str, fp: str) -> str:
     """sha256 of the resolved scenario's values (``to_dict``: not its TOML, whose comments
     change with the documentation), the sweep's arguments, the controller's name and its
-    :func:`fingerprint` ``fp``. Not of ``n``: a sweep is extended by a larger ``n``."""
+    fingerprint ``fp`` (``rvdjax.sim.setup.fingerprint``). Not of ``n``: a sweep is extended
+    by a larger ``n``."""
     h = hashlib.sha256()
     h.update(json.dumps(scn.to_dict(), sort_keys=True).encode("utf-8"))
     h.update(b"\0")

@@ -27,7 +27,6 @@ no two quantities of different units are added.
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import equinox as eqx
 import jax
@@ -39,13 +38,15 @@ from jaxtyping import Array, Float
 from rvdjax._errors import UserError
 from rvdjax.config import ConfigError, DispersionConfig, NNConfig, Scenario, TuneConfig
 from rvdjax.control.networks import Networks
+from rvdjax.core.batching import vectorize
 from rvdjax.core.numerics import safe_norm, safe_sqrt
-from rvdjax.sim import build, closed_loop
-from rvdjax.sim.criteria import noise_floor, reach_band
-from rvdjax.sim.devices import BATCH_AXIS, batch_shardings, padded_size
+from rvdjax.sim import closed_loop
+from rvdjax.sim.build import periods
+from rvdjax.sim.devices import BATCH_AXIS, batch_shardings, choose_engine, padded_size
+from rvdjax.sim.dispersion import dispersed_rollout
 from rvdjax.sim.metrics import Criteria
-from rvdjax.studies.dispersion import dispersed_rollout, make_draws
-from rvdjax.studies.montecarlo.rollout import rollout_metrics
+from rvdjax.sim.setup import Setup, setup, with_band
+from rvdjax.studies.montecarlo.rollout import sweep_metrics
 from rvdjax.studies.tune.params import auto_record_every, free_to_gains, gains_to_free
 
 __all__ = [
@@ -82,39 +83,51 @@ class TuneError(UserError, RuntimeError):
 
 
 class Problem(eqx.Module):
-    """One tuning objective: a base rollout plus how parameters enter it (a pytree).
+    """One tuning objective: a resolved setup plus how parameters enter it (a pytree).
 
-    ``sim``: the nominal simulation (horizon, ``save_every = record_every``, ``checkpoint``)
-    with the controller's initial parameters; ``weights`` ``[8]`` (:data:`TERMS`);
-    ``limits`` ``[2]``: force and torque limit of the excess penalty; ``crit``: the corridor's
-    geometry (``rvdjax.sim.build.criteria``). Static: ``scn`` (the resolved scenario of this
-    horizon; its ``[dispersion]`` gives the draws) and ``what``.
+    ``setup``: the traceable setup (``rvdjax.sim.setup``) of the nominal rollout (horizon,
+    ``save_every = record_every``, ``checkpoint``) with the controller's initial parameters,
+    its criteria (the corridor's geometry) and dispersion; ``weights`` ``[8]``
+    (:data:`TERMS`); ``limits`` ``[2]``: force and torque limit of the excess penalty. Static:
+    ``what`` and ``engine`` (how a batch is vectorised, ``rvdjax.core.batching.ENGINES``).
+    Every value is an array, so problems that differ in values share one compile.
     """
 
-    sim: closed_loop.Simulation
+    setup: Setup
     weights: jax.Array
     limits: jax.Array
-    crit: Criteria
-    scn: Scenario = eqx.field(static=True)
     what: str = eqx.field(static=True)
+    engine: str = eqx.field(static=True, default="vmap")
+
+    @property
+    def sim(self) -> closed_loop.Simulation:
+        return self.setup.sim
 
 
 def make_problem(
-    scn: Scenario,
+    base: Scenario | Setup,
     what: str | None = None,
     nets: Networks | None = None,
     *,
     horizon: float | None = None,
     record_every: int | None = None,
     checkpoint: bool | None = None,
+    engine: str = "vmap",
 ) -> Problem:
-    """The tuning objective of ``scn`` (weights, limits and defaults from ``scn.tune``).
+    """The tuning objective of a scenario (weights, limits and defaults from its ``[tune]``).
 
-    ``what``: ``"gains"`` or ``"network"`` (then ``nets``, ``rvdjax.control.networks.Networks``,
-    are the NN-tuned SMC's networks). ``horizon`` (s; default ``sim.horizon``), ``record_every``
-    (default ``tune.record_every``; 0 = :func:`auto_record_every`) and ``checkpoint``
-    (default ``tune.checkpoint``).
+    ``base``: the scenario, or a setup (``rvdjax.sim.setup.setup``: its scenario, controller
+    and parameters). ``what``: ``"gains"`` or ``"network"`` (then ``nets``,
+    ``rvdjax.control.networks.Networks``, are the NN-tuned SMC's networks). ``horizon`` (s;
+    default ``sim.horizon``), ``record_every`` (default ``tune.record_every``; 0 =
+    :func:`auto_record_every`), ``checkpoint`` (default ``tune.checkpoint``) and ``engine``
+    (``vmap``, ``batch_last``; ``auto`` is resolved per call).
     """
+    pair = None
+    if isinstance(base, Setup):
+        scn, pair = base.scenario, (base.sim.controller, base.sim.params)
+    else:
+        scn = base
     t: TuneConfig = scn.tune
     what = t.what if what is None else what
     if what not in ("gains", "network"):
@@ -122,12 +135,11 @@ def make_problem(
     horizon = scn.sim.horizon if horizon is None else float(horizon)
     record_every = t.record_every if record_every is None else int(record_every)
     checkpoint = t.checkpoint if checkpoint is None else bool(checkpoint)
-    n = max(1, math.ceil(horizon / scn.sim.dt - 1e-9))
-    k = auto_record_every(n) if record_every == 0 else record_every
+    k = auto_record_every(periods(horizon, scn.sim.dt)) if record_every == 0 else record_every
     # the static scenario of the problem: what the rollouts depend on only (the [tune]
     # values are arrays of the problem; [nn] matters to the network only), so that runs
     # differing in budget or weights share one compiled function
-    steps = k * math.ceil(n / k)  # whole blocks of record_every periods
+    steps = periods(horizon, scn.sim.dt, k)  # whole blocks of record_every periods
     scn_h = scn.replace(sim={"horizon": steps * scn.sim.dt, "save_every": k}, tune=TuneConfig())
     if what == "gains":
         scn_h = scn_h.replace(nn=NNConfig())
@@ -135,14 +147,12 @@ def make_problem(
     scn_h = scn_h.replace(
         dispersion={"trajectory": dflt.trajectory, "trajectory_every": dflt.trajectory_every}
     )
-    dtype = build.resolve_dtype(scn.sim.dtype)
-    if what == "network" and nets is None:
+    if what == "network" and nets is None and pair is None:
         raise TuneError("what = 'network' needs the NN-tuned SMC's networks (nets)")
     name = "smc" if what == "gains" else "nn_smc"
-    ctrl, params = build.controller(scn_h, name, nets=nets, dtype=dtype)
-    sim = build.simulation(scn_h, ctrl, params, warn=False)
-    sim = dataclasses.replace(sim, checkpoint=checkpoint)
-    c = lambda x: jnp.asarray(np.asarray(x, dtype=float), dtype)
+    s = setup(scn_h, name if pair is None else pair, nets=nets if pair is None else None)
+    s = dataclasses.replace(s, sim=dataclasses.replace(s.sim, checkpoint=checkpoint))
+    c = lambda x: jnp.asarray(np.asarray(x, dtype=float), s.dtype)
     weights = c(
         [
             t.weight_position,
@@ -156,7 +166,7 @@ def make_problem(
         ]
     )
     limits = c([t.force_limit, t.torque_limit])
-    return Problem(sim, weights, limits, build.criteria(scn_h, dtype), scn_h, what)
+    return Problem(s.traceable(), weights, limits, what, engine)
 
 
 def initial_theta(problem: Problem):
@@ -219,16 +229,16 @@ def _rollout(problem: Problem, theta, base_key, index, sign=1.0):
     """``(terms [8], trajectory)`` of rollout ``index`` with free parameters ``theta``
     (``sign = -1``: its antithetic mirror, ``rvdjax.studies.dispersion``)."""
     sim = eqx.tree_at(lambda s: s.params, problem.sim, controller_params(problem, theta))
-    d = problem.scn.dispersion
-    tr, _ = dispersed_rollout(sim, make_draws(problem.scn), d, base_key, index, sign)
-    return objective_terms(tr, sim, problem.limits, problem.crit), tr
+    tr, _ = dispersed_rollout(sim, problem.setup.dispersion, base_key, index, sign)
+    return objective_terms(tr, sim, problem.limits, problem.setup.criteria), tr
 
 
 def batch_objective(problem: Problem, theta, base_key, indices, signs=None):
     """Per-rollout objective ``J`` ``[B]`` and terms ``[B, 8]`` of rollouts ``indices``
     (``signs`` ``[B]``: +-1, -1 for an antithetic mirror; default all +1)."""
     signs = jnp.ones(jnp.shape(indices)) if signs is None else signs
-    terms = jax.vmap(lambda i, sg: _rollout(problem, theta, base_key, i, sg)[0])(indices, signs)
+    one = lambda i, sg: _rollout(problem, theta, base_key, i, sg)[0]
+    terms = vectorize(problem.engine)(one, in_axes=(0, 0))(indices, signs)
     return terms @ problem.weights, terms
 
 
@@ -309,16 +319,16 @@ def _mesh_fn(kind: str, devs):
         specs = (P(), P(), P(), P(ax))
     else:
 
-        def local(theta, problem, base_key, band, indices):
+        def local(theta, problem, base_key, indices):
             def one(i):
                 terms, tr = _rollout(problem, theta, base_key, i)
-                out = rollout_metrics(tr, build.criteria(problem.scn), band)
+                out = sweep_metrics(tr, problem.setup.criteria, problem.setup.band)
                 out.update(terms=terms, objective=terms @ problem.weights)
                 return out
 
-            return jax.tree.map(gather, jax.vmap(one)(indices))
+            return jax.tree.map(gather, vectorize(problem.engine)(one)(indices))
 
-        specs = (P(), P(), P(), P(), P(ax))
+        specs = (P(), P(), P(), P(ax))
     mesh = batch_shardings(devs)[0].mesh
     # check_vma off: diffrax's internal while loops carry unvarying zeros
     fn = jax.jit(jax.shard_map(local, mesh=mesh, in_specs=specs, out_specs=P(), check_vma=False))
@@ -328,6 +338,13 @@ def _mesh_fn(kind: str, devs):
 
 def _devices(devs):
     return list(jax.devices() if devs is None else devs)
+
+
+def _with_engine(problem: Problem, batch: int, devs) -> Problem:
+    """``problem`` with its ``auto`` engine resolved for ``batch`` rollouts per call."""
+    if problem.engine != "auto":
+        return problem
+    return dataclasses.replace(problem, engine=choose_engine("auto", batch, devs)[0])
 
 
 def _host(tree):
@@ -340,6 +357,7 @@ def _host(tree):
 def _grad_call(theta, problem: Problem, base_key, indices, scale, devices, signs):
     devs = _devices(devices)
     idx, w, batch = _over_mesh(indices, devs, pad_with_first=True)
+    problem = _with_engine(problem, idx.size, devs)
     dtype = np.dtype(problem.weights.dtype)
     args = (
         _host(theta),
@@ -398,6 +416,7 @@ def population_objective(thetas, problem: Problem, base_key, indices, *, devices
     split over the mesh of ``devices`` (as :func:`loss_and_grad`)."""
     devs = _devices(devices)
     idx, _, batch = _over_mesh(indices, devs, pad_with_first=False)
+    problem = dataclasses.replace(problem, engine="vmap")  # inside a vmap over candidates
     J = _mesh_fn("population", devs)(_host(thetas), problem, base_key, _global(idx, batch))
     return J[:, : np.asarray(indices).size]
 
@@ -415,16 +434,15 @@ def evaluate(problem: Problem, theta, seed: int, n: int, *, chunk: int = 256, de
     """
     devs = _devices(devices)
     base_key = jax.random.key(seed)
-    floor = None
-    if problem.scn.criteria.reach_band == 0:  # of the initial controller: one band for all
-        floor = noise_floor(sim=problem.sim, key=base_key)
-    band = jnp.asarray(reach_band(problem.scn, floor)[0], problem.sim.dt.dtype)
+    # the band of the initial controller (its noise floor with this seed): one for every theta
+    problem = dataclasses.replace(problem, setup=with_band(problem.setup, base_key))
     size = min(chunk, n)
+    problem = _with_engine(problem, padded_size(size, len(devs)), devs)
     fn = _mesh_fn("evaluate", devs)
     parts: dict[str, list] = {}
     for lo in range(0, n, size):
         idx, _, batch = _over_mesh(np.arange(lo, lo + size), devs, pad_with_first=False)
-        res = jax.device_get(fn(_host(theta), problem, base_key, band, _global(idx, batch)))
+        res = jax.device_get(fn(_host(theta), problem, base_key, _global(idx, batch)))
         for k, v in res.items():
             parts.setdefault(k, []).append(np.asarray(v)[: min(size, n - lo)])
     out = {k: np.concatenate(v) for k, v in parts.items()}

@@ -268,6 +268,7 @@ def run(
     progress: bool = True,
     quiet: bool = False,
     plot: bool = True,
+    engine: str = "auto",
 ) -> TuneResult:
     """Tune the controller of ``scn`` (module doc); returns a :class:`TuneResult`.
 
@@ -281,6 +282,8 @@ def run(
         steps: optimizer steps (default ``tune.steps``; the baselines get
             ``steps * accumulate // population`` generations).
         max_steps: stop this session after this many steps / generations (resumable).
+        engine: how a batch of rollouts is vectorised (``auto``, ``vmap``, ``batch_last``;
+            ``rvdjax.sim.devices.choose_engine`` resolves ``auto`` per call: the same values).
     """
     if method not in METHODS:
         raise TuneError(f"method = {method!r} is invalid: need one of {', '.join(METHODS)}")
@@ -293,8 +296,8 @@ def run(
     what = t.what if what is None else what
     _warn_float32(scn)
     train_h = t.horizon if t.horizon > 0 else scn.sim.horizon
-    problem = make_problem(smooth_surrogate(scn), what, nets, horizon=train_h)
-    problem_val = make_problem(scn, what, nets, record_every=1, checkpoint=False)
+    problem = make_problem(smooth_surrogate(scn), what, nets, horizon=train_h, engine=engine)
+    problem_val = make_problem(scn, what, nets, record_every=1, checkpoint=False, engine=engine)
     theta0 = initial_theta(problem)
     outdir = None if out is None else Path(out)
     if outdir is not None:
@@ -430,6 +433,7 @@ def _final_metrics(
         "validation_horizon_s": problem_val.sim.n_steps * float(problem_val.sim.dt),
         "record_every": problem.sim.save_every,
         "checkpoint": problem.sim.checkpoint,
+        "engine": problem.engine,
         "nonfinite_steps": sum(not r["finite"] for r in train),
         "grad_norm": None
         if not gn

@@ -1,0 +1,178 @@
+"""Dispersed rollouts: the one way every study draws a rollout of the ``[dispersion]`` section.
+
+The section becomes a :class:`Dispersion` pytree once (``rvdjax.sim.build.dispersion``): its
+magnitudes are arrays, so a sweep that changes only them reuses the compiled rollout; only
+the pose distribution's kind and what is recorded are static. Monte Carlo, tuning and the
+dispersed comparison all go through :func:`dispersed_rollout`, so rollout ``i`` of a seed is
+the same rollout in each of them.
+
+Randomness. Rollout ``i`` draws everything from ``key_i = fold_in(key(seed), i)``
+(:func:`rollout_key`) alone::
+
+    k_init, k_mismatch, k_disturbance, k_noise = split(key_i, 4)
+    k_pose, k_twist = split(k_init);  k_mass, k_inertia = split(k_mismatch)
+    k_scale, k_phase, k_random = split(k_disturbance, 3)
+
+(``k_noise`` is the key of ``closed_loop.simulate``), so a rollout's result does not depend on
+the chunk size, the number of devices or processes, or on which other rollouts run.
+
+Dispersions: ``h_0 = h_nom exp(hat(xi))`` (a right, chaser-body-frame perturbation;
+``xi = [rotation (rad); translation (m)]`` Gaussian ``L n`` with ``L L^T`` the pose covariance,
+or uniform in ``+-pose_half_width``); ``sigma_0 = sigma_nom + n``, ``n ~ N(0,
+diag(twist_std^2))``; the controller's nominal chaser is the true chaser with mass and
+inertia times ``mismatch.*_factor * U(1 - spread, 1 + spread)``
+(``Controller.with_nominal_chaser``); the disturbance amplitude is multiplied by
+``U(disturbance_scale)``, ``U(disturbance_phase)`` is added to its phase and the ``random``
+kind gets its own key.
+
+Antithetic rollouts (``sign = -1``, for variance reduction in tuning): the mirror of rollout
+``i`` uses the same keys with every Gaussian draw negated (``pose_xi``, ``twist`` and the
+measurement noise, through the noise factors ``-L``) and every uniform draw reflected about
+the middle of its range (``lo + hi - u``; for the uniform pose, ``-xi``). The ``random``
+disturbance's own draws are shared, not mirrored. ``sign = +1`` is rollout ``i`` exactly.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from rvdjax.core import lie
+from rvdjax.core.dynamics import RelativeState
+from rvdjax.sim import closed_loop
+
+__all__ = ["POSE_KINDS", "Dispersion", "rollout_key", "draws", "disperse", "dispersed_rollout"]
+
+#: The pose distributions: none, Gaussian (``pose_factor`` ``L``), uniform (``pose_half_width``).
+POSE_KINDS = ("none", "gaussian", "uniform")
+
+
+class Dispersion(eqx.Module):
+    """The ``[dispersion]`` section (with ``[mismatch]``'s factors) as arrays (module doc).
+
+    ``pose_factor`` ``[6, 6]`` (``L``, rad and m), ``pose_half_width`` ``[6]``, ``twist_std``
+    ``[6]`` (rad/s, m/s); ``mass_range``, ``inertia_range`` ``[2]``: the bounds of the
+    uniform factors, ``mass_factor``, ``inertia_factor``: the mismatch factors they multiply;
+    ``disturbance_scale``, ``disturbance_phase`` ``[2]``: the bounds of their uniform draws.
+    Static: ``pose`` (:data:`POSE_KINDS`), and whether and how often a sweep records the
+    trajectory (``trajectory``, ``trajectory_every``).
+    """
+
+    pose_factor: Float[Array, "6 6"]
+    pose_half_width: Float[Array, "6"]
+    twist_std: Float[Array, "6"]
+    mass_range: Float[Array, "2"]
+    inertia_range: Float[Array, "2"]
+    mass_factor: Float[Array, ""]
+    inertia_factor: Float[Array, ""]
+    disturbance_scale: Float[Array, "2"]
+    disturbance_phase: Float[Array, "2"]
+    pose: str = eqx.field(static=True, default="none")
+    trajectory: bool = eqx.field(static=True, default=True)
+    trajectory_every: int = eqx.field(static=True, default=1)
+
+
+def rollout_key(seed: int, index) -> Any:
+    """The key from which rollout ``index`` draws everything: ``fold_in(key(seed), index)``."""
+    return jax.random.fold_in(jax.random.key(seed), index)
+
+
+def draws(d: Dispersion, key, sign=1.0) -> dict:
+    """The dispersion draws of the rollout with key ``key`` (``sign = -1``: its antithetic
+    mirror, module doc). Pure; key schedule in the module doc.
+
+    ``pose_xi`` [6] (rad, m; 0 for ``pose = "none"``), ``twist`` [6] (added to sigma; exactly
+    0 on the axes of zero ``twist_std``), ``mass_factor`` and ``inertia_factor`` (nominal /
+    true, mismatch factors included), ``disturbance_scale``, ``disturbance_phase``,
+    ``disturbance_key``, ``noise_key`` (the key of ``closed_loop.simulate``) and
+    ``noise_sign`` (+-1, the measurement noise's).
+    """
+    dtype = d.twist_std.dtype
+    mirror = jnp.asarray(sign, dtype) < 0
+
+    def uniform(k, bounds):
+        lo, hi = bounds[0], bounds[1]
+        u = jax.random.uniform(k, (), dtype, lo, hi)
+        return jnp.where(mirror, lo + hi - u, u)
+
+    def symmetric(x):
+        return jnp.where(mirror, -x, x)
+
+    k_init, k_mis, k_dist, k_noise = jax.random.split(key, 4)
+    k_pose, k_twist = jax.random.split(k_init)
+    k_mass, k_inertia = jax.random.split(k_mis)
+    k_scale, k_phase, k_random = jax.random.split(k_dist, 3)
+    if d.pose == "none":
+        xi = jnp.zeros(6, dtype)
+    elif d.pose == "gaussian":
+        xi = symmetric(d.pose_factor @ jax.random.normal(k_pose, (6,), dtype))
+    else:
+        xi = symmetric(d.pose_half_width * jax.random.uniform(k_pose, (6,), dtype, -1.0, 1.0))
+    twist = symmetric(d.twist_std * jax.random.normal(k_twist, (6,), dtype))
+    return {
+        "pose_xi": xi,
+        "twist": jnp.where(d.twist_std > 0, twist, jnp.zeros_like(twist)),
+        "mass_factor": d.mass_factor * uniform(k_mass, d.mass_range),
+        "inertia_factor": d.inertia_factor * uniform(k_inertia, d.inertia_range),
+        "disturbance_scale": uniform(k_scale, d.disturbance_scale),
+        "disturbance_phase": uniform(k_phase, d.disturbance_phase),
+        "disturbance_key": k_random,
+        "noise_key": k_noise,
+        "noise_sign": jnp.where(mirror, -1.0, 1.0).astype(dtype),
+    }
+
+
+def disperse(sim: closed_loop.Simulation, dr: dict, d: Dispersion) -> closed_loop.Simulation:
+    """The nominal ``sim`` with the draws ``dr`` of :func:`draws` applied (module doc).
+
+    ``sim.params`` are the controller's nominal parameters; its model of the chaser becomes
+    the true chaser scaled by the drawn factors (``Controller.with_nominal_chaser``). With
+    ``d.pose = "none"`` the nominal pose is kept exactly (and the twist where ``twist_std``
+    is 0: its draw is 0).
+    """
+    rel = sim.x0.rel
+    if d.pose == "none":
+        R0, p0 = rel.R, rel.p
+    else:
+        h0 = lie.from_rotation_translation(rel.R, rel.p) @ lie.exp(dr["pose_xi"])
+        R0, p0 = h0[:3, :3], h0[:3, 3]
+    sigma0 = rel.sigma + dr["twist"]
+    body = sim.plant.chaser.scaled(dr["mass_factor"], dr["inertia_factor"])
+    params = sim.controller.with_nominal_chaser(sim.params, body)
+    dist = sim.disturbance
+    dist_i = eqx.tree_at(
+        lambda q: (q.amplitude, q.phase, q.key),
+        dist,
+        (
+            dist.amplitude * dr["disturbance_scale"],
+            dist.phase + dr["disturbance_phase"],
+            dr["disturbance_key"],
+        ),
+    )
+    noise, mirror = sim.noise, dr["noise_sign"] < 0  # -L: the antithetic measurement noise
+    flip = lambda L: jnp.where(mirror, -L, L)
+    noise = eqx.tree_at(
+        lambda n: (n.pose_factor, n.twist_factor),
+        noise,
+        (flip(noise.pose_factor), flip(noise.twist_factor)),
+    )
+    return eqx.tree_at(
+        lambda s: (s.x0.rel, s.params, s.disturbance, s.noise),
+        sim,
+        (RelativeState(R0, p0, sigma0), params, dist_i, noise),
+    )
+
+
+def dispersed_rollout(
+    sim: closed_loop.Simulation, d: Dispersion, base_key, index, sign=1.0
+) -> tuple[closed_loop.Trajectory, dict]:
+    """``(trajectory, draws)`` of rollout ``index`` of ``base_key = key(seed)``: the draws of
+    ``fold_in(base_key, index)``, applied to ``sim`` (:func:`disperse`) and simulated with the
+    drawn noise key. ``sign = -1``: the rollout's antithetic mirror (module doc). Pure;
+    ``vmap`` it over ``index`` (and ``sign``)."""
+    dr = draws(d, jax.random.fold_in(base_key, index), sign)
+    return closed_loop.simulate(disperse(sim, dr, d), dr["noise_key"]), dr
