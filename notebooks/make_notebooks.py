@@ -92,15 +92,13 @@ t0 = time.perf_counter()
 traj = jax.block_until_ready(run(sim, jax.random.key(0)))
 print(f"second call (run only): {1e3 * (time.perf_counter() - t0):.0f} ms")
 
-from rvdjax.sim import build, criteria
-from rvdjax.sim.metrics import metrics
+from rvdjax.sim.setup import evaluate, floor_to_host, setup
 
-# the criteria of [criteria]; the reach band from the noise floor: the same rollout (same
-# noise) started on the surface at the docked state
-floor = criteria.noise_floor(sim=sim, key=jax.random.key(0))
-band, how = criteria.reach_band(scn, floor)
-m = metrics(traj, build.criteria(scn), reach_band=band,
-            reach_time_bound=build.reach_time_bound(scn)).to_dict()
+# one evaluation: the rollout, the same rollout (same noise) started on the surface at the
+# docked state, its noise floor, the reach band from it, and the metrics of [criteria]
+ev = jax.device_get(evaluate(setup(scn), jax.random.key(0)))
+m = {k: float(v) for k, v in ev.metrics.items() if np.ndim(v) == 0}
+floor = floor_to_host(ev.floor)
 for k in ("final_position_error", "final_attitude_error", "delta_v", "max_force"):
     print(f"{k:22s} {m[k]:.4g}")
 print(f"true-state s inside the band from {m['reach_time']:.3g} s "
@@ -118,7 +116,7 @@ errors settle to a noise floor of a few cm and about 0.01 rad rather than to zer
         """\
 from rvdjax import plots
 
-bound = build.reach_time_bound(scn)
+bound = m["reach_time_bound"]
 fig, axes = plt.subplots(2, 2, figsize=(12, 7), layout="constrained")
 plots.plot_position(traj, ax=axes[0, 0], zoom=bound)
 plots.plot_attitude(traj, ax=axes[0, 1], zoom=bound)
@@ -446,15 +444,14 @@ writes it as `tuned.toml`); simulate both on the same noise key."""
     ),
     new_code_cell(
         """\
-from rvdjax.sim import build
-from rvdjax.sim.metrics import metrics
+from rvdjax.sim.setup import evaluate, setup
 
 tuned = tune.tuned_scenario(scn, res.theta)
-run = jax.jit(simulate)
 rows = {}
 for name, s in (("default", scn), ("tuned", tuned)):
-    tr = run(rvdjax.simulation(s), jax.random.key(7))
-    rows[name] = metrics(tr, build.criteria(s), reach_band=0.1).to_dict()
+    ev = jax.device_get(evaluate(setup(s.with_overrides(["criteria.reach_band=0.1"])),
+                                 jax.random.key(7), surface=False))
+    tr, rows[name] = ev.trajectory, {k: float(v) for k, v in ev.metrics.items() if np.ndim(v) == 0}
     plt.semilogy(np.asarray(tr.t), np.linalg.norm(np.asarray(tr.rel_position), axis=-1),
                  label=name)
 plt.xlabel("t (s)")

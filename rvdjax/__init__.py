@@ -58,6 +58,7 @@ from rvdjax.core.dynamics import (  # noqa: E402
 from rvdjax.core.integrate import group_step, make_solver  # noqa: E402
 from rvdjax.sim import build, closed_loop, metrics  # noqa: E402
 from rvdjax.sim.build import CONTROLLERS, simulation  # noqa: E402
+from rvdjax.sim.setup import Evaluation, Setup, evaluate, setup  # noqa: E402
 from rvdjax.sim.closed_loop import (  # noqa: E402
     Noise,
     Simulation,
@@ -74,7 +75,7 @@ _LAZY = {
     "tune": "rvdjax.studies.tune",
     "compare": "rvdjax.studies.compare",
     "nn_training": "rvdjax.studies.nn_training",
-    "dispersion": "rvdjax.studies.dispersion",
+    "dispersion": "rvdjax.sim.dispersion",
     "stats": "rvdjax.studies.stats",
     "bench": "rvdjax.bench",
     "plots": "rvdjax.plots",
@@ -89,6 +90,10 @@ def __getattr__(name: str):
 
 
 __all__ = [
+    "Setup",
+    "setup",
+    "Evaluation",
+    "evaluate",
     "core",
     "control",
     "config",

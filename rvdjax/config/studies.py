@@ -40,7 +40,7 @@ class DispersionConfig(Section):
     U(disturbance_scale) and adds U(disturbance_phase) to its phase (the random kind also gets
     its own key); rotates the thrust direction by a Gaussian misalignment and scales its
     magnitude by U(1 - spread, 1 + spread). Measurement noise is switched by [noise]. See
-    ``rvdjax.studies.dispersion``.
+    ``rvdjax.sim.dispersion``.
     """
 
     section: ClassVar[str] = "dispersion"
@@ -249,7 +249,7 @@ class TuneConfig(Section):
         "bool",
         "",
         "gradient steps on antithetic pairs: the batch is batch/2 rollouts and their mirrors "
-        "(every Gaussian draw negated, every uniform one reflected; rvdjax.studies.dispersion), "
+        "(every Gaussian draw negated, every uniform one reflected; rvdjax.sim.dispersion), "
         "so batch must be even",
         rule="false, or true with an even tune.batch",
         check=_check_antithetic,

@@ -58,7 +58,7 @@ The Monte Carlo above varies the measurement noise only, with a batch runner of 
 ``--dispersed`` adds a sweep of both controllers through
 ``rvdjax.studies.montecarlo.run_montecarlo`` (controllers ``"smc"`` and ``"nn_smc"``): the
 ``[dispersion]`` draws of initial pose and twist, model mismatch and disturbance
-(``rvdjax.studies.dispersion``), identical per rollout index for both controllers; its
+(``rvdjax.sim.dispersion``), identical per rollout index for both controllers; its
 statistics go to ``metrics.json["dispersed"]``.
 
 ``--quick`` (tests): 5 s horizon, Euler steps, 4 hidden units, 2 + 1 rollouts per scenario,

@@ -8,7 +8,7 @@ row). Step ``j`` averages the gradients of the micro-batches ``n = j*accumulate 
 (j+1)*accumulate - 1`` (``tune.accumulate``, default 1); micro-batch ``n`` is the fresh Monte
 Carlo rollouts ``n*batch ... (n+1)*batch - 1`` of ``tune.seed``, or with ``tune.antithetic``
 the rollouts ``n*batch/2 ... (n+1)*batch/2 - 1`` and their antithetic mirrors
-(``rvdjax.studies.dispersion``).
+(``rvdjax.sim.dispersion``).
 
 Baselines (``cmaes`` / ``random``), same objective and seeds, equal rollout budget:
 generation ``g`` scores ``population`` candidates, all on the same ``batch`` rollouts

@@ -2,7 +2,7 @@
 per rollout, differentiable with respect to the controller's free parameters.
 
 Rollout ``i`` of a batch is exactly rollout ``i`` of ``rvdjax.studies.montecarlo`` with the
-same seed (``rvdjax.studies.dispersion.dispersed_rollout``: the same draws and noise key);
+same seed (``rvdjax.sim.dispersion.dispersed_rollout``: the same draws and noise key);
 per rollout (:func:`objective_terms`, weights in ``[tune]``)::
 
     J = w_p int |port error| dt + w_a int angle(E) dt + w_dv delta_v + w_ti torque_impulse
@@ -227,7 +227,7 @@ def objective_terms(
 
 def _rollout(problem: Problem, theta, base_key, index, sign=1.0):
     """``(terms [8], trajectory)`` of rollout ``index`` with free parameters ``theta``
-    (``sign = -1``: its antithetic mirror, ``rvdjax.studies.dispersion``)."""
+    (``sign = -1``: its antithetic mirror, ``rvdjax.sim.dispersion``)."""
     sim = eqx.tree_at(lambda s: s.params, problem.sim, controller_params(problem, theta))
     tr, _ = dispersed_rollout(sim, problem.setup.dispersion, base_key, index, sign)
     return objective_terms(tr, sim, problem.limits, problem.setup.criteria), tr
