@@ -58,7 +58,6 @@ from rvdjax.core.dynamics import (  # noqa: E402
 from rvdjax.core.integrate import group_step, make_solver  # noqa: E402
 from rvdjax.sim import build, closed_loop, metrics  # noqa: E402
 from rvdjax.sim.build import CONTROLLERS, simulation  # noqa: E402
-from rvdjax.sim.setup import Evaluation, Setup, evaluate, setup  # noqa: E402
 from rvdjax.sim.closed_loop import (  # noqa: E402
     Noise,
     Simulation,
@@ -67,6 +66,7 @@ from rvdjax.sim.closed_loop import (  # noqa: E402
     simulate,
     simulate_batch,
 )
+from rvdjax.sim.setup import Evaluation, Setup, evaluate, setup  # noqa: E402
 
 #: Modules imported on first access (``from rvdjax import montecarlo``): name -> module.
 _LAZY = {
