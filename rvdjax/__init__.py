@@ -26,7 +26,7 @@ import jax as _jax
 if _os.environ.get("RVDJAX_ENABLE_X64", "1") != "0":
     _jax.config.update("jax_enable_x64", True)
 
-from rvdjax import config, control, core, sim  # noqa: E402
+from rvdjax import config, control, core, sim, soa  # noqa: E402
 from rvdjax._errors import UserError  # noqa: E402
 from rvdjax._version import __version__  # noqa: E402
 from rvdjax.config import ConfigError, Scenario  # noqa: E402
@@ -44,8 +44,7 @@ from rvdjax.control import (  # noqa: E402
     smc,
 )
 from rvdjax.control.smc import reaching_time_bound, sig  # noqa: E402
-from rvdjax.core import batching, disturbance, dynamics, integrate, lie, orbit  # noqa: E402
-from rvdjax.core.batching import batch_last  # noqa: E402
+from rvdjax.core import disturbance, dynamics, integrate, lie, orbit  # noqa: E402
 from rvdjax.core.disturbance import Disturbance  # noqa: E402
 from rvdjax.core.dynamics import (  # noqa: E402
     Gravity,
@@ -66,6 +65,7 @@ from rvdjax.sim.closed_loop import (  # noqa: E402
     simulate,
     simulate_batch,
 )
+from rvdjax.soa import batch_last  # noqa: E402
 
 #: Modules imported on first access (``from rvdjax import montecarlo``): name -> module.
 _LAZY = {
@@ -109,7 +109,7 @@ __all__ = [
     "simulate",
     "simulate_batch",
     "batch_last",
-    "batching",
+    "soa",
     "measure",
     "Disturbance",
     "Noise",

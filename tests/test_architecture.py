@@ -20,6 +20,7 @@ RANK = {
     "_errors": 0,
     "_version": 0,
     "io": 1,
+    "soa": 1,
     "core": 2,
     "plots": 2,
     "control": 3,

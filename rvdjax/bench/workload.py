@@ -26,9 +26,9 @@ import jax.numpy as jnp
 from jax.sharding import PartitionSpec as P
 
 from rvdjax.config import Scenario, preset
-from rvdjax.core.batching import vectorize
 from rvdjax.sim import build, closed_loop
 from rvdjax.sim.devices import batch_shardings
+from rvdjax.soa import vectorize
 
 __all__ = [
     "EFFORT_WEIGHT",

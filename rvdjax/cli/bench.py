@@ -9,9 +9,9 @@ from rvdjax.bench.run import QUICK, STANDARD, format_text, run_bench
 from rvdjax.bench.workload import DEFAULT_CHUNK
 from rvdjax.cli.common import add_device_args, check_outfile, check_positive
 from rvdjax.config import PRESETS
-from rvdjax.core.batching import ENGINES
 from rvdjax.io.atomic import atomic_write_json
 from rvdjax.sim.devices import configure_cpu_devices
+from rvdjax.soa import ENGINES
 
 __all__ = ["register", "run"]
 

@@ -16,8 +16,8 @@ from rvdjax.cli.common import (
     start_devices,
 )
 from rvdjax.control import networks
-from rvdjax.core.batching import ENGINES
 from rvdjax.sim.build import CONTROLLERS, resolve_dtype
+from rvdjax.soa import ENGINES
 from rvdjax.studies.montecarlo import one_line, run_montecarlo
 
 __all__ = ["register", "run"]

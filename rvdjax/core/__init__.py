@@ -2,7 +2,8 @@
 dynamics and the integrator on the group.
 
 Every function here is pure, jittable and vmappable, keeps the dtype of its inputs and never
-sees a scenario: the core imports nothing of rvdjax outside ``rvdjax.core``.
+sees a scenario: outside ``rvdjax.core`` the core imports only ``rvdjax.soa`` (where
+``numerics`` registers its ``sincos`` rule).
 
 * ``lie``: SO(3) / SE(3) hat, exp, log, adjoints and Jacobians (rotation-first twists).
 * ``orbit``: Keplerian elements, point-mass and J2 gravity, differential gravity,

@@ -8,7 +8,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 from jaxtyping import Array, ArrayLike, Float
+
+from rvdjax.soa import register_rule
 
 __all__ = ["float_dtype", "safe_sqrt", "safe_norm", "nonneg_pow", "sincos", "atan2"]
 
@@ -100,9 +103,10 @@ def sincos(x: Float[ArrayLike, "..."]) -> tuple[Float[Array, "..."], Float[Array
     XLA's CPU backend evaluates ``sin`` and ``cos`` as scalar libm calls (float32, 2048
     elements: 1.57 ns per element for both, against 0.61 ns here), and the closed loop takes
     about 50 of them per control period (the SO(3)/SE(3) coefficient functions, the
-    sinusoidal disturbance). The ``batch_last`` interpreter evaluates every batched ``sin``
-    and ``cos`` with this (the library code calls ``jnp.sin``/``jnp.cos``, which compile
-    faster where they run once per rollout or under ``vmap``). Here: the argument reduced
+    sinusoidal disturbance). This module registers it as the ``rvdjax.soa`` rule of batched
+    ``sin`` and ``cos`` entries, so ``batch_last`` evaluates them with it (the library code
+    calls ``jnp.sin``/``jnp.cos``, which compile faster where they run once per rollout or
+    under ``vmap``). Here: the argument reduced
     by multiples of pi/4 (Cody-Waite, in three parts) and Cephes' minimax polynomials on
     [-pi/4, pi/4], float32 and float64.
     Within one ulp (absolute) of the exact values for |x| up to 1e6 (float32) and 1e12
@@ -132,6 +136,20 @@ def _sincos_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
     s, c = sincos(x)
     return (s, c), (c * dx, -s * dx)
+
+
+def _sin_entry(x, **params):
+    """A batched ``sin`` of ``rvdjax.soa`` (an explicit ``accuracy`` keeps the primitive)."""
+    return sincos(x)[0] if params.get("accuracy") is None else lax.sin_p.bind(x, **params)
+
+
+def _cos_entry(x, **params):
+    """A batched ``cos`` of ``rvdjax.soa`` (an explicit ``accuracy`` keeps the primitive)."""
+    return sincos(x)[1] if params.get("accuracy") is None else lax.cos_p.bind(x, **params)
+
+
+register_rule(lax.sin_p, _sin_entry)
+register_rule(lax.cos_p, _cos_entry)
 
 
 # atan on [0, 1]: beyond the split t -> (t - 1) / (t + 1) and pi/4 added; Cephes' atanf

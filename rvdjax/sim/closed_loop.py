@@ -43,7 +43,6 @@ from jaxtyping import Array, Float, Key
 from rvdjax.control.base import Controller, Measurement
 from rvdjax.core import lie
 from rvdjax.core.actuators import Actuators, saturate, thrust, wheel_torque
-from rvdjax.core.batching import batch_last
 from rvdjax.core.disturbance import Disturbance
 from rvdjax.core.dynamics import (
     PlantParams,
@@ -57,6 +56,7 @@ from rvdjax.core.dynamics import (
 )
 from rvdjax.core.integrate import group_step
 from rvdjax.core.numerics import safe_norm
+from rvdjax.soa import batch_last
 
 __all__ = [
     "Noise",

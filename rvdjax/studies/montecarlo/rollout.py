@@ -26,9 +26,9 @@ import numpy as np
 from jax.sharding import PartitionSpec as P
 
 from rvdjax.config import DispersionConfig, Scenario
-from rvdjax.core.batching import vectorize
 from rvdjax.sim import build, closed_loop, devices
 from rvdjax.sim import metrics as _metrics
+from rvdjax.soa import vectorize
 from rvdjax.studies.dispersion import dispersed_rollout, make_draws
 
 __all__ = [

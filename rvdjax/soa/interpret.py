@@ -1,5 +1,5 @@
 """The ``batch_last`` interpreter: a jaxpr evaluated on split/packed values, control flow
-re-emitted around interpreted bodies (``rvdjax.core.batching``)."""
+re-emitted around interpreted bodies (``rvdjax.soa``)."""
 
 from __future__ import annotations
 
@@ -9,10 +9,11 @@ import jax
 from jax import lax
 from jax.extend import core as jcore
 
-from rvdjax.core.batching.rules import (
-    _ELEMENTWISE,
+from rvdjax.soa.registry import ELEMENTWISE, keyed, primitives
+from rvdjax.soa.rules import (
     _LEADING_AXES,
     _REDUCE,
+    _RESHAPE,
     _STRUCTURAL,
     _as_elementwise,
     _dot_general,
@@ -22,7 +23,7 @@ from rvdjax.core.batching.rules import (
     _fallback,
     _reduce_split,
 )
-from rvdjax.core.batching.values import (
+from rvdjax.soa.values import (
     _P,
     _S,
     _U,
@@ -45,7 +46,7 @@ def _eval(jaxpr, consts, args: list[_Val], n) -> list[_Val]:
     for eqn in jaxpr.eqns:
         for v in eqn.invars:
             if not isinstance(v, jcore.Literal):
-                uses[v] = uses.get(v, 0) + _FAN_OUT.get(eqn.primitive.name, 1)
+                uses[v] = uses.get(v, 0) + (2 if eqn.primitive in _FAN_OUT else 1)
     for v in jaxpr.outvars:
         if not isinstance(v, jcore.Literal):
             uses[v] = uses.get(v, 0) + 1
@@ -72,12 +73,7 @@ def _eval(jaxpr, consts, args: list[_Val], n) -> list[_Val]:
 
 # Uses of an operand that count as several: it reaches several entries of the output
 # (products, broadcasts) or an unknown number of uses inside a sub-jaxpr.
-_FAN_OUT = {
-    name: 2
-    for name in (
-        "dot_general broadcast_in_dim jit pjit custom_jvp_call remat2 checkpoint scan cond"
-    ).split()
-}
+_FAN_OUT = frozenset(primitives("dot_general broadcast_in_dim jit custom_jvp_call remat scan cond"))
 
 
 def _apply(eqn, vals: list[_Val], n) -> list[_Val]:
@@ -86,25 +82,24 @@ def _apply(eqn, vals: list[_Val], n) -> list[_Val]:
     if not any(v.batched for v in vals):
         out = prim.bind(*(v.value for v in vals), **prim.get_bind_params(params))
         return [_Val(o, _U) for o in (out if prim.multiple_results else [out])]
-    name = prim.name
-    rule = _RULES.get(name)
+    rule = _RULES.get(prim)
     if rule is not None:
         return rule(eqn, vals, n)
     split_ok = all(_small(v.aval) for v in eqn.outvars) and all(
         v.kind != _P or _small(a.aval) for v, a in zip(vals, eqn.invars, strict=True)
     )
-    if name in _ELEMENTWISE:
+    if prim in ELEMENTWISE:
         if split_ok:
             return [_Val(_elementwise_split(prim, params, vals, n), _S)]
         shape = eqn.outvars[0].aval.shape
         args = [_as_elementwise(v, shape, n) for v in vals]
         return [_Val(prim.bind(*args, **params), _P)]
-    if name in _REDUCE and split_ok:
-        return [_Val(_reduce_split(_REDUCE[name], vals[0].split(), params["axes"]), _S)]
-    if name in _LEADING_AXES:
+    if prim in _REDUCE and split_ok:
+        return [_Val(_reduce_split(_REDUCE[prim], vals[0].split(), params["axes"]), _S)]
+    if prim in _LEADING_AXES:
         return [_Val(prim.bind(vals[0].packed(n), **params), _P)]
-    structural = _STRUCTURAL.get(name)
-    if name == "reshape" and (params.get("dimensions") is not None or len(vals) > 1):
+    structural = _STRUCTURAL.get(prim)
+    if prim is _RESHAPE and (params.get("dimensions") is not None or len(vals) > 1):
         structural = None
     if structural is not None:
         split_rule, packed_rule = structural
@@ -192,7 +187,7 @@ def _scan(eqn, vals, n):
 
 def _cond(eqn, vals, n):
     if vals[0].batched:  # a batched branch index: every branch, then a select (as vmap does)
-        return _fallback(eqn, vals, n)
+        return _fallback(eqn, vals, n, "batched branch index")
     branches = eqn.params["branches"]
     ops = [v.unsplit(n) for v in vals[1:]]
     want = [
@@ -251,7 +246,7 @@ def _custom_jvp(eqn, vals, n):
     """The primal evaluated split; the derivative rule the original one, vmapped."""
     p = eqn.params
     if p.get("symbolic_zeros"):
-        return _fallback(eqn, vals, n)
+        return _fallback(eqn, vals, n, "symbolic zeros")
     call = p["call_jaxpr"]
     flat, layouts = _flatten(vals, n)
     # Fixed output layouts, since under differentiation only the jvp rule is traced.
@@ -270,22 +265,22 @@ def _custom_jvp(eqn, vals, n):
     @fn.defjvp
     def fn_jvp(primals, tangents):
         def original(*xs):
-            return conformed(_fallback(eqn, _unflatten(list(xs), layouts), n))
+            return conformed(_fallback(eqn, _unflatten(list(xs), layouts), n, "derivative rule"))
 
         return jax.jvp(original, list(primals), list(tangents))
 
     return _unflatten(list(fn(*flat)), out_layouts)
 
 
-_RULES: dict[str, Callable] = {
-    "dynamic_slice": _dynamic_slice,
-    "dynamic_update_slice": _dynamic_update_slice,
-    "dot_general": _dot_general,
-    "jit": _inline_jit,
-    "pjit": _inline_jit,
-    "scan": _scan,
-    "cond": _cond,
-    "remat2": _remat,
-    "checkpoint": _remat,
-    "custom_jvp_call": _custom_jvp,
-}
+_RULES: dict[object, Callable] = keyed(
+    {
+        "dynamic_slice": _dynamic_slice,
+        "dynamic_update_slice": _dynamic_update_slice,
+        "dot_general": _dot_general,
+        "jit": _inline_jit,
+        "scan": _scan,
+        "cond": _cond,
+        "remat": _remat,
+        "custom_jvp_call": _custom_jvp,
+    }
+)

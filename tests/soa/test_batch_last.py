@@ -1,4 +1,5 @@
-"""``rvdjax.core.batching.batch_last`` against ``jax.vmap``, the oracle it must reproduce.
+"""``rvdjax.soa.batch_last`` against ``jax.vmap`` on one composite function (the families one by
+one: ``test_soa.py``).
 
 One function exercises every kind of rule (split elementwise and structural primitives,
 small and large ``dot_general``, reductions, ``scan`` whose carry becomes batched, ``cond``
@@ -13,7 +14,7 @@ import numpy as np
 import pytest
 
 from rvdjax.core import lie
-from rvdjax.core.batching import SPLIT_SIZE, batch_last
+from rvdjax.soa import SPLIT_SIZE, batch_last
 
 B = 5
 

@@ -1,5 +1,5 @@
 """Rules of the ``batch_last`` interpreter for elementwise, structural and ``dot_general``
-primitives, and the ``jax.vmap`` fallback for any other (``rvdjax.core.batching``)."""
+primitives, and the ``jax.vmap`` fallback for any other (``rvdjax.soa``)."""
 
 from __future__ import annotations
 
@@ -12,43 +12,39 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from rvdjax.core import numerics
-from rvdjax.core.batching.values import _P, _S, _entry, _small, _Val
+from rvdjax.soa.registry import entry_rule, keyed, primitive, primitives, record_fallback
+from rvdjax.soa.values import _P, _S, _entry, _small, _Val
 
 #: A ``dot_general`` of split operands with at most this many scalar products is emitted as
 #: its multiply-adds; a larger one (the gain network's layers) as one packed ``dot_general``.
 SMALL_DOT = 512
 
-# Elementwise primitives: operands of one shape (or rank-0 scalars), output of that shape.
-_ELEMENTWISE = frozenset(
-    """abs acos acosh add and asin asinh atan atan2 atanh cbrt ceil clamp conj
-    convert_element_type copy copy_p cos cosh digamma div erf erf_inv erfc exp exp2 expm1 floor
-    ge gt igamma imag integer_pow is_finite le lgamma log log1p logistic lt max min mul ne neg
-    nextafter not or pow real reduce_precision rem round rsqrt select_n shift_left
-    shift_right_arithmetic shift_right_logical sign sin sinh sqrt square stop_gradient sub tan
-    tanh xor eq population_count clz bitcast_convert_type""".split()
-)
-
 # Reductions over leading axes (packed: bound unchanged; split: folded entry by entry).
-_REDUCE = {
-    "reduce_sum": lax.add,
-    "reduce_max": lax.max,
-    "reduce_min": lax.min,
-    "reduce_prod": lax.mul,
-    "reduce_and": lax.bitwise_and,
-    "reduce_or": lax.bitwise_or,
-}
+_REDUCE = keyed(
+    {
+        "reduce_sum": lax.add,
+        "reduce_max": lax.max,
+        "reduce_min": lax.min,
+        "reduce_prod": lax.mul,
+        "reduce_and": lax.bitwise_and,
+        "reduce_or": lax.bitwise_or,
+    }
+)
 
 # Packed values: primitives whose parameters index the leading axes only, bound unchanged.
 _LEADING_AXES = frozenset(
-    """reduce_sum reduce_max reduce_min reduce_prod reduce_and reduce_or reduce_xor argmax
-    argmin squeeze cumsum cumprod cummax cummin cumlogsumexp rev""".split()
+    primitives(
+        """reduce_sum reduce_max reduce_min reduce_prod reduce_and reduce_or reduce_xor argmax
+        argmin squeeze cumsum cumprod cummax cummin cumlogsumexp rev"""
+    )
 )
 
 
-def _fallback(eqn, vals: list[_Val], n) -> list[_Val]:
-    """Any primitive, through ``jax.vmap`` of it with the batch axis last on both sides."""
+def _fallback(eqn, vals: list[_Val], n, reason: str = "no rule") -> list[_Val]:
+    """Any primitive, through ``jax.vmap`` of it with the batch axis last on both sides
+    (counted and logged: ``registry.record_fallback``)."""
     prim = eqn.primitive
+    record_fallback(prim, reason)
     bp = prim.get_bind_params(eqn.params)
     out = jax.vmap(
         lambda *a: prim.bind(*a, **bp),
@@ -74,15 +70,10 @@ def _elementwise_split(prim, params, vals, n):
     return out
 
 
-# sin and cos on [B] entries: numerics.sincos, vectorised arithmetic where XLA's CPU backend
-# calls the C library per element (the closed loop's ~50 per control period).
-_SINCOS_INDEX = {"sin": 0, "cos": 1}
-
-
 def _bind_elementwise(prim, entries, params):
-    i = _SINCOS_INDEX.get(prim.name)
-    if i is not None and jnp.ndim(entries[0]) == 1:  # sincos handles any dtype
-        return numerics.sincos(entries[0])[i]
+    rule = entry_rule(prim)
+    if rule is not None and jnp.ndim(entries[0]) == 1:  # a batched [B] entry
+        return rule(*entries, **params)
     return prim.bind(*entries, **params)
 
 
@@ -202,16 +193,19 @@ def _packed_rev(eqn, arrs, n):
     return lax.rev(arrs[0], tuple(_p(eqn, "dimensions")))
 
 
-_STRUCTURAL: dict[str, tuple] = {
-    "broadcast_in_dim": (_split_broadcast_in_dim, _packed_broadcast_in_dim),
-    "reshape": (_split_reshape, _packed_reshape),
-    "slice": (_split_slice, _packed_slice),
-    "squeeze": (_split_squeeze, _packed_squeeze),
-    "transpose": (_split_transpose, _packed_transpose),
-    "concatenate": (_split_concatenate, _packed_concatenate),
-    "stack": (_split_stack, _packed_stack),
-    "rev": (_split_rev, _packed_rev),
-}
+_STRUCTURAL = keyed(
+    {
+        "broadcast_in_dim": (_split_broadcast_in_dim, _packed_broadcast_in_dim),
+        "reshape": (_split_reshape, _packed_reshape),
+        "slice": (_split_slice, _packed_slice),
+        "squeeze": (_split_squeeze, _packed_squeeze),
+        "transpose": (_split_transpose, _packed_transpose),
+        "concatenate": (_split_concatenate, _packed_concatenate),
+        "stack": (_split_stack, _packed_stack),
+        "rev": (_split_rev, _packed_rev),
+    }
+)
+_RESHAPE = primitive("reshape")
 
 
 def _start_indices(vals: list[_Val]) -> tuple:
@@ -222,14 +216,14 @@ def _start_indices(vals: list[_Val]) -> tuple:
 
 def _dynamic_slice(eqn, vals, n):
     if any(v.batched for v in vals[1:]):
-        return _fallback(eqn, vals, n)
+        return _fallback(eqn, vals, n, "batched start indices")
     sizes = (*eqn.params["slice_sizes"], n)
     return [_Val(lax.dynamic_slice(vals[0].packed(n), _start_indices(vals[1:]), sizes), _P)]
 
 
 def _dynamic_update_slice(eqn, vals, n):
     if any(v.batched for v in vals[2:]):
-        return _fallback(eqn, vals, n)
+        return _fallback(eqn, vals, n, "batched start indices")
     start = _start_indices(vals[2:])
     return [_Val(lax.dynamic_update_slice(vals[0].packed(n), vals[1].packed(n), start), _P)]
 

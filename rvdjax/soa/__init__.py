@@ -1,47 +1,32 @@
-"""``batch_last``: ``jax.vmap`` in structure-of-arrays form.
+"""``jax.vmap`` in structure-of-arrays form: :func:`batch_last`, a program transform.
 
-``jax.vmap`` puts the batch axis first: a batch of 3-vectors is ``[B, 3]``, of rotations
-``[B, 3, 3]``, and every small product of the closed loop becomes a strided ``B``-long loop
-over 3x3 blocks, which XLA's CPU backend does not vectorise (2.6-3.2 us per rollout-step of
-the paper workload for ~3000 useful flops). In structure-of-arrays form every scalar
-component of a small value is its own contiguous ``[B]`` array: a batch of rotations is nine
-``[B]`` arrays, a 3x3 product 27 multiply-adds of ``[B]`` arrays, and the whole step one
-chain of elementwise vector code across the batch.
+Why: ``jax.vmap`` puts the batch axis first, so every small product of the closed loop is a
+strided loop over 3x3 blocks, which XLA's CPU backend does not vectorise. :func:`batch_last`
+traces the single-rollout function to a jaxpr and evaluates it on batched values held
+**split** (at most :data:`SPLIT_SIZE` elements: one ``[B]`` array per scalar component;
+slices, reshapes and transposes are bookkeeping at trace time, a 3x3 product its 27
+multiply-adds) or **packed** (larger values, the batch axis last): one implementation of
+the physics, the step one stream of elementwise vector code (``docs/performance.md``).
 
-Rather than a second, hand-written component-wise copy of the physics, :func:`batch_last`
-is a batching transform of the one implementation: it traces the single-rollout function to a
-jaxpr (the ``[..., 3]`` code as written) and evaluates that jaxpr on batched values kept in
-one of three forms:
+Native rules, keyed by the primitive objects of the installed JAX (``registry``):
 
-* **unbatched**: a plain array, shared by the batch (what ``in_axes=None`` passes and what
-  depends on it only, e.g. the target's orbit);
-* **split** (values of at most :data:`SPLIT_SIZE` elements: vectors, twists, 3x3 to 6x6
-  matrices): a numpy object array of the value's shape whose entries are ``[B]`` arrays (or
-  unbatched scalars). Slices, reshapes, transposes, broadcasts and concatenations are
-  bookkeeping on the object array at trace time and cost nothing at run time; elementwise
-  primitives apply entry by entry; small ``dot_general``\\ s become their multiply-adds;
-* **packed** (larger values: recorded trajectories, network layers): one array with the
-  batch axis **last** (``[..., B]``), every primitive's parameters extended by that axis.
+* elementwise primitives (``registry.ELEMENTWISE``), and the rules other layers register
+  for ``[B]`` entries (:func:`register_rule`: ``rvdjax.core.numerics`` puts ``sincos`` in
+  for ``sin`` and ``cos``);
+* ``broadcast_in_dim reshape slice squeeze transpose concatenate stack rev``;
+  ``dynamic_slice``, ``dynamic_update_slice`` at unbatched indices;
+* ``dot_general`` (small: multiply-adds, at most :data:`SMALL_DOT` products; else packed),
+  reductions and cumulative primitives over leading axes, ``argmax``, ``argmin``;
+* ``jit`` (inlined), ``scan``, ``cond`` on an unbatched index, ``remat2``
+  (``jax.checkpoint``), ``custom_jvp_call`` (its derivative rule through ``jax.vmap``):
+  bodies interpreted, so ``jax.grad`` keeps the rematerialisation and the custom rules.
 
-Batched ``sin`` and ``cos`` entries are evaluated by ``rvdjax.core.numerics.sincos``
-(vectorised arithmetic, where XLA's CPU backend calls the C library per element; within
-one ulp of it).
-
-A split value used more than once is materialised: each entry divided by a runtime 1.0
-(exact), since XLA's fusion would otherwise recompute a cheap producer inside every
-consumer, and a 3x3 product feeding nine entries compounds that (``values._materialize``).
-
-Control flow (``scan``, ``cond`` on an unbatched index, ``jax.checkpoint``, ``jit``,
-``custom_jvp``) is re-emitted with its body evaluated the same way, split values crossing the
-boundary as their entries, so ``jax.grad`` of the result still rematerialises and still uses
-the custom derivative rules. Every other primitive (random bits, gathers, ``while``) goes
-through ``jax.vmap`` of it with ``in_axes = out_axes = -1`` on packed values: correct for any
-primitive, at the price of the packing around it.
-
-The values are those of ``jax.vmap``: the same operations on the same numbers; only a sum
-over a contracted or reduced axis may round in another order (float64 trajectories agree to
-~1e-15 relative). ``in_axes`` takes ``0`` or ``None`` (a pytree prefix, as for ``jax.vmap``);
-every output is batched along axis 0.
+Any other primitive (random bits, gathers, ``while``, ``custom_vjp_call``, a ``cond`` on a
+batched index) goes through ``jax.vmap`` of it on packed values: correct, at the price of
+the packing; each such equation is counted (:func:`fallbacks`) and logged (debug, logger
+``rvdjax.soa``). Values are ``jax.vmap``'s to rounding (a contracted or reduced sum may
+round in another order; ``sincos`` is within an ulp of ``sin``, ``cos``). ``in_axes``
+takes ``0`` or ``None`` per leaf; every output is batched along axis 0.
 """
 
 from __future__ import annotations
@@ -53,11 +38,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rvdjax.core.batching.interpret import _eval
-from rvdjax.core.batching.rules import SMALL_DOT
-from rvdjax.core.batching.values import _P, _U, SPLIT_SIZE, _runtime_bits, _trace_scope, _Val
+from rvdjax.soa.interpret import _eval
+from rvdjax.soa.registry import LOG, fallbacks, register_rule
+from rvdjax.soa.rules import SMALL_DOT
+from rvdjax.soa.values import _P, _U, SPLIT_SIZE, _runtime_bits, _trace_scope, _Val
 
-__all__ = ["batch_last", "vectorize", "ENGINES", "SPLIT_SIZE", "SMALL_DOT"]
+__all__ = [
+    "batch_last",
+    "vectorize",
+    "fallbacks",
+    "register_rule",
+    "ENGINES",
+    "SPLIT_SIZE",
+    "SMALL_DOT",
+]
 
 #: The two ways to vectorise a function over a batch: ``jax.vmap`` (batch axis first; fast to
 #: compile) and :func:`batch_last` (structure of arrays; faster on CPU for large batches).
@@ -104,8 +98,11 @@ def batch_last(fun: Callable, in_axes: Any = 0) -> Callable:
             _Val(jnp.moveaxis(x, 0, -1), _P) if f else _Val(x, _U)
             for x, f in zip(leaves, flags, strict=True)
         ]
-        with _trace_scope(_runtime_bits(inputs)):
+        with fallbacks() as seen, _trace_scope(_runtime_bits(inputs)):
             outs = _eval(closed.jaxpr, closed.consts, inputs, n)
+        if seen:
+            name = getattr(fun, "__name__", repr(fun))
+            LOG.debug("batch_last(%s): through jax.vmap: %s", name, dict(sorted(seen.items())))
         outs = [
             jnp.moveaxis(o.packed(n), -1, 0)
             if o.kind != _U

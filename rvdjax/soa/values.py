@@ -1,5 +1,5 @@
 """The values of the ``batch_last`` interpreter: unbatched, split into ``[B]`` entries, or packed
-with a trailing batch axis (``rvdjax.core.batching``), their conversions, and the
+with a trailing batch axis (``rvdjax.soa``), their conversions, and the
 materialisation of multi-use entries."""
 
 from __future__ import annotations
