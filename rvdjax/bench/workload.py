@@ -26,10 +26,10 @@ import jax.numpy as jnp
 from jax.sharding import PartitionSpec as P
 
 from rvdjax.config import Scenario, preset
-from rvdjax.core.batching import vectorize
 from rvdjax.sim import closed_loop
 from rvdjax.sim.devices import batch_shardings
 from rvdjax.sim.setup import setup
+from rvdjax.soa import vectorize
 
 __all__ = [
     "EFFORT_WEIGHT",
@@ -112,7 +112,7 @@ def rollout_cost(sim, key):
 
 def map_batch(f, sim, keys, chunk: int | None = None, engine: str = "vmap"):
     """``f(sim, key)`` over the batch ``keys`` (``sim`` shared), vectorised by ``engine``
-    (``rvdjax.core.batching.ENGINES``): one batch, or (``chunk``) sequential chunks of
+    (``rvdjax.soa.ENGINES``): one batch, or (``chunk``) sequential chunks of
     ``chunk`` rollouts (``jax.lax.map``; a remainder runs as one more, smaller batch)."""
     g = vectorize(engine)(f, in_axes=(None, 0))
     n = keys.shape[0]

@@ -26,7 +26,7 @@ held torque. What the trajectory records as ``force`` and ``torque`` is what the
 The rollout is a pure function of a ``Simulation`` pytree and a key: ``jax.vmap`` over a
 batch of them (or of keys) gives Monte Carlo, ``jax.grad`` through it gives gain tuning.
 :func:`simulate_batch` is the same batch in structure-of-arrays form
-(``rvdjax.core.batching.batch_last``): the same values, faster for large batches on CPU,
+(``rvdjax.soa.batch_last``): the same values, faster for large batches on CPU,
 slower to compile.
 """
 
@@ -43,7 +43,6 @@ from jaxtyping import Array, Float, Key
 from rvdjax.control.base import Controller, Measurement
 from rvdjax.core import lie
 from rvdjax.core.actuators import Actuators, saturate, thrust, wheel_torque
-from rvdjax.core.batching import batch_last
 from rvdjax.core.disturbance import Disturbance
 from rvdjax.core.dynamics import (
     PlantParams,
@@ -57,6 +56,7 @@ from rvdjax.core.dynamics import (
 )
 from rvdjax.core.integrate import group_step
 from rvdjax.core.numerics import safe_norm
+from rvdjax.soa import batch_last
 
 __all__ = [
     "Noise",
@@ -354,7 +354,7 @@ def simulate_batch(sim: Simulation, keys: Key[Array, " B"], in_axes=(None, 0)) -
     """``jax.vmap(simulate, in_axes)(sim, keys)`` in structure-of-arrays form.
 
     Every small value of the rollout (vectors, twists, rotations, 6x6 blocks) is carried as
-    one ``[B]`` array per component (``rvdjax.core.batching.batch_last``), so the step is
+    one ``[B]`` array per component (``rvdjax.soa.batch_last``), so the step is
     elementwise vector code across the batch instead of ``B`` small matrix products. Same
     values as ``jax.vmap`` (float64 to ~1e-15 relative), differentiable (``jax.grad``
     through it keeps the checkpointing and the gradient-safe rules). On the 2-core test CPU,

@@ -21,7 +21,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from rvdjax._errors import UserError
-from rvdjax.core.batching import ENGINES
+from rvdjax.soa import ENGINES
 
 __all__ = [
     "DeviceError",
@@ -81,7 +81,7 @@ def batch_shardings(devices: Sequence[Any]) -> tuple[NamedSharding, NamedShardin
     return NamedSharding(mesh, P(BATCH_AXIS)), NamedSharding(mesh, P())
 
 
-#: The engines a command takes: ``auto`` and those of ``rvdjax.core.batching.ENGINES``.
+#: The engines a command takes: ``auto`` and those of ``rvdjax.soa.ENGINES``.
 ENGINE_CHOICES = ("auto", *ENGINES)
 #: ``auto`` picks ``batch_last`` for batches (per jitted call) of at least this many rollouts
 #: on CPU devices: below a few hundred its longer compile outweighs its faster steps
@@ -93,7 +93,7 @@ def choose_engine(engine: str, batch: int, devices: Sequence[Any]) -> tuple[str,
     """``(engine, why)``: ``engine`` itself unless it is ``auto``, which is ``batch_last`` on
     CPU devices for a ``batch`` of at least :data:`AUTO_MIN_BATCH` rollouts per call and
     ``vmap`` elsewhere (small batches; accelerators, where ``batch_last`` is unmeasured).
-    The values are the same either way (``rvdjax.core.batching``)."""
+    The values are the same either way (``rvdjax.soa``)."""
     if engine not in ENGINE_CHOICES:
         raise DeviceError(
             f"engine = {engine!r} is invalid: need one of {', '.join(ENGINE_CHOICES)}"

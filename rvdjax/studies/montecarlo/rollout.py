@@ -24,10 +24,10 @@ import jax
 import numpy as np
 from jax.sharding import PartitionSpec as P
 
-from rvdjax.core.batching import vectorize
 from rvdjax.sim import closed_loop, devices
 from rvdjax.sim.dispersion import dispersed_rollout
 from rvdjax.sim.setup import Setup, rollout_metrics
+from rvdjax.soa import vectorize
 
 __all__ = [
     "SCALAR_METRICS",
@@ -141,7 +141,7 @@ _RUNNERS: dict = {}
 
 def runner(devs: Sequence[Any], engine: str = "vmap"):
     """``(jitted chunk function, batch sharding, replicated sharding)`` per devices and
-    ``engine`` (``rvdjax.core.batching.ENGINES``). The function is ``f(setup, base_key,
+    ``engine`` (``rvdjax.soa.ENGINES``). The function is ``f(setup, base_key,
     indices) -> {name: [len(indices), ...]}`` and takes ``setup.traceable()``: ``jax.jit``
     compiles once per structure of the setup (horizon steps, controller type, dtype), not
     per value."""

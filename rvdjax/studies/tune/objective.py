@@ -38,7 +38,6 @@ from jaxtyping import Array, Float
 from rvdjax._errors import UserError
 from rvdjax.config import ConfigError, DispersionConfig, NNConfig, Scenario, TuneConfig
 from rvdjax.control.networks import Networks
-from rvdjax.core.batching import vectorize
 from rvdjax.core.numerics import safe_norm, safe_sqrt
 from rvdjax.sim import closed_loop
 from rvdjax.sim.build import periods
@@ -46,6 +45,7 @@ from rvdjax.sim.devices import BATCH_AXIS, batch_shardings, choose_engine, padde
 from rvdjax.sim.dispersion import dispersed_rollout
 from rvdjax.sim.metrics import Criteria
 from rvdjax.sim.setup import Setup, setup, with_band
+from rvdjax.soa import vectorize
 from rvdjax.studies.montecarlo.rollout import sweep_metrics
 from rvdjax.studies.tune.params import auto_record_every, free_to_gains, gains_to_free
 
@@ -89,7 +89,7 @@ class Problem(eqx.Module):
     ``save_every = record_every``, ``checkpoint``) with the controller's initial parameters,
     its criteria (the corridor's geometry) and dispersion; ``weights`` ``[8]``
     (:data:`TERMS`); ``limits`` ``[2]``: force and torque limit of the excess penalty. Static:
-    ``what`` and ``engine`` (how a batch is vectorised, ``rvdjax.core.batching.ENGINES``).
+    ``what`` and ``engine`` (how a batch is vectorised, ``rvdjax.soa.ENGINES``).
     Every value is an array, so problems that differ in values share one compile.
     """
 
