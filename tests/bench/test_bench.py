@@ -44,7 +44,8 @@ def test_quick_bench_prints_one_json_object_with_the_keys():
     for k in (*keys, "realistic_rollouts_per_s"):
         assert isinstance(r[k], float) and np.isfinite(r[k]) and r[k] > 0, k
     assert r["batch"] == 2 and r["dtype"] == "float32" and r["devices"] == 1
-    assert r["n_steps"] == 5 and r["quick"] is True and r["engine"] == "vmap"
+    assert r["n_steps"] == 5 and r["quick"] is True and r["engine"] == "auto"
+    assert r["forward"][0]["engine"] == "vmap"  # auto at a batch of 2
     assert r["speedup"] == pytest.approx(r["rollouts_per_s"] / r["scipy_rollouts_per_s"])
     f = r["forward"][0]
     assert f["finite"] and f["compile_s"] > 0 and f["median_s"] > 0

@@ -13,7 +13,7 @@ from rvdjax import soa
 from rvdjax.config import PRESETS, preset
 from rvdjax.sim import build, closed_loop
 from rvdjax.sim.setup import setup
-from rvdjax.studies.montecarlo import rollout
+from rvdjax.studies.montecarlo.rollout import rollout
 
 # The fallbacks, the same for every preset (counts differ: paper / realistic):
 # * random_split, random_fold_in, random_bits: the rollout's noise keys (and the dispersion's
@@ -44,7 +44,7 @@ def test_the_closed_loop_falls_back_only_where_expected(name):
 def test_the_monte_carlo_rollout_falls_back_only_where_expected(name):
     s = setup(_scenario(name))
     s = dataclasses.replace(s, band=jnp.ones(6, s.dtype)).traceable()
-    f = soa.batch_last(rollout.rollout, in_axes=(None, None, 0))
+    f = soa.batch_last(rollout, in_axes=(None, None, 0))
     with soa.fallbacks() as seen:
         jax.eval_shape(f, s, jax.random.key(1), jnp.arange(3, dtype=jnp.int32))
     assert set(seen) == MONTECARLO
