@@ -33,7 +33,13 @@ from rvdjax.control.base import Controller
 from rvdjax.io.checkpoint import digest
 from rvdjax.sim import build
 from rvdjax.sim.closed_loop import Simulation, Trajectory, simulate
-from rvdjax.sim.criteria import NOISE_FLOOR_SOURCE, noise_floor, reach_band, with_surface_run
+from rvdjax.sim.criteria import (
+    NOISE_FLOOR_SOURCE,
+    noise_floor,
+    reach_band,
+    sampling_floor,
+    with_surface_run,
+)
 from rvdjax.sim.dispersion import Dispersion
 from rvdjax.sim.metrics import Criteria, metrics
 
@@ -155,7 +161,7 @@ def setup(
     name, ctrl, params = _controller(scn, controller, nets, online)
     c = scn.controller
     bound = build.reach_time_bound(scn)
-    sampling = (scn.sim.dt * np.asarray(c.ks1, float) / 2.0) ** (1.0 / (1.0 - c.l1))  # C9
+    sampling = sampling_floor(scn.sim.dt, np.asarray(c.ks1, float), c.l1)
     fixed = scn.criteria.reach_band > 0
     fp = fingerprint(ctrl, params)
     h = hashlib.sha256(json.dumps(scn.to_dict(), sort_keys=True).encode("utf-8"))
