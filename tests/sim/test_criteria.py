@@ -36,7 +36,7 @@ def runs():
 
 def _sampling_floor(scn):
     c = scn.controller
-    return criteria.sampling_floor(scn.sim.dt, np.asarray(c.ks1), c.l1)
+    return np.asarray(criteria.sampling_floor(scn.sim.dt, np.asarray(c.ks1), c.l1))
 
 
 def test_on_surface_starts_docked_and_stays_there_without_noise(runs):

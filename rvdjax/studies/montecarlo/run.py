@@ -307,10 +307,13 @@ def run_montecarlo(
     )
     t0 = time.perf_counter()
     n_done = initial
+    chunk_wall = []  # the first includes the compile
     try:
         for c in todo:
             lo, hi = bounds[c]
+            tc = time.perf_counter()
             res = run_chunk(run, s, base_key, lo, hi, padded)
+            chunk_wall.append(time.perf_counter() - tc)
             if outdir is not None:
                 store.save_chunk(outdir / store.chunk_name(c), res, chash, c)
                 if pidx == 0:
@@ -330,6 +333,7 @@ def run_montecarlo(
         "this_session_rollouts": computed,
         "this_session_wall_s": wall,
         "this_session_rollouts_per_s": computed / wall if computed and wall > 0 else None,
+        "chunk_wall_s": chunk_wall,
         "devices": [str(dv) for dv in devices],
         "process_count": pcount,
         "engine": engine,
