@@ -86,6 +86,8 @@ def test_map_batch_chunks_and_engines_give_the_vmapped_values():
 def test_timed_together_interleaves_the_calls_and_skips_over_the_memory_limit():
     """Each function's first call in order, then rounds of one call each (the log of an
     ordered host callback); a function over ``max_bytes`` is compiled, not run."""
+    import time
+
     import jax
     import jax.numpy as jnp
     from jax.experimental import io_callback
@@ -93,21 +95,35 @@ def test_timed_together_interleaves_the_calls_and_skips_over_the_memory_limit():
     from rvdjax.bench.measure import timed, timed_together
 
     log = []
+    nap = 0.02  # s: what each call of "b" sleeps (in its host callback), so at least its time
 
-    def logged(name):
+    def logged(name, sleep=0.0):
+        def note():
+            log.append(name)
+            time.sleep(sleep)
+
         def f(x):
-            io_callback(lambda: log.append(name), None, ordered=True)
+            io_callback(note, None, ordered=True)
             return x * 2.0
 
         return jax.jit(f)
 
     x = jnp.ones(3)
-    ra, rb = timed_together([(logged("a"), (x,)), (logged("b"), (x,))], repeats=3)
+    t0 = time.perf_counter()
+    ra, rb = timed_together([(logged("a"), (x,)), (logged("b", nap), (x,))], repeats=3)
+    wall = time.perf_counter() - t0
     assert log == ["a", "b"] * 4
     for r in (ra, rb):
         assert len(r["times_s"]) == 3 and r["median_s"] == sorted(r["times_s"])[1]
-        assert r["first_call_s"] >= r["compile_s"] > 0
+        # first call = compile + first run, each measured (the run waited for)
+        assert r["first_call_s"] == pytest.approx(r["compile_s"] + r["first_run_s"], rel=1e-12)
+        assert r["compile_s"] > 0 and r["first_run_s"] > 0
         np.testing.assert_array_equal(r["_out"], 2.0 * np.ones(3))
+    # every timed call waited for its result: "b" sleeps `nap` per call; all the timed
+    # intervals lie inside the wall time of the whole call
+    assert rb["first_run_s"] >= nap and min(rb["times_s"]) >= nap
+    parts = sum(r["compile_s"] + r["first_run_s"] + sum(r["times_s"]) for r in (ra, rb))
+    assert parts <= wall
     log.clear()
     big = jax.jit(lambda x: jnp.outer(x, x))  # a 4096 x 4096 output
     skipped, ran = timed_together([(big, (jnp.ones(4096),)), (logged("c"), (x,))], 2, 1e5)

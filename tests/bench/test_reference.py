@@ -72,12 +72,18 @@ def _sigma_dot_from_absolute(y, ydot):
     xi_c_dot = np.concatenate([wc_dot, np.cross(vbc, wc) + Rc.T @ ac])
     xi_t = np.concatenate([wt, vbt])
     xi_t_dot = np.concatenate([wt_dot, np.cross(vbt, wt) + Rt.T @ at])
-    h = np.asarray(lie.from_rotation_translation(jnp.asarray(Rh), jnp.asarray(ph)))
-    A = np.asarray(lie.Ad_inv(jnp.asarray(h)))
+    # Ad_{h^-1} = [[R^T, 0], [-R^T S(p), R^T]], ad_xi = [[S(w), 0], [S(v), S(w)]]
+    # (equations.md, Conventions), in NumPy
+    z = np.zeros((3, 3))
+    A = np.block([[Rh.T, z], [-Rh.T @ _S(ph), Rh.T]])
     a_xi_t = A @ xi_t
     sigma = np.concatenate([wc, vbc]) - a_xi_t
-    ad_sigma = np.asarray(lie.ad(jnp.asarray(sigma)))
+    ad_sigma = np.block([[_S(sigma[:3]), z], [_S(sigma[3:]), _S(sigma[:3])]])
     return xi_c_dot + ad_sigma @ a_xi_t - A @ xi_t_dot
+
+
+def _S(w):
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
 
 
 def test_numpy_rhs_matches_closed_loop_vector_field(sim64):

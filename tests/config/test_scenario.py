@@ -824,7 +824,8 @@ def test_horizon_must_be_whole_records(overrides, needle):
     with pytest.raises(ConfigError, match="sim.horizon") as e:
         Scenario.paper().with_overrides(overrides)
     assert needle in str(e.value)
-    assert Scenario.paper().with_overrides(["sim.horizon=1.05", "sim.save_every=7"])
+    ok = Scenario.paper().with_overrides(["sim.horizon=1.05", "sim.save_every=7"])
+    assert (ok.sim.horizon, ok.sim.save_every, ok.sim.dt) == (1.05, 7, 0.01)  # 15 records of 7
 
 
 @pytest.mark.parametrize("text", ["controller.ks1=[1,2", "sim.dtype='float32", "nn.hidden={a=1"])

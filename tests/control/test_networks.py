@@ -10,7 +10,6 @@ import pytest
 
 from rvdjax.config import Scenario
 from rvdjax.control import networks as nn
-from rvdjax.control import smc
 from rvdjax.sim import build
 
 SCN = Scenario.paper()
@@ -94,9 +93,47 @@ def test_delta_phi_s_general_form():
     # equations.md C10: the difference of Eq. 20 at constant gains, also across a sign change of s
     s = jnp.asarray([0.3, -0.2, 1.5, -2.0, 0.01, 0.0])
     s_prev = jnp.asarray([-0.4, 0.5, 1.2, -1.0, -0.02, 0.3])
-    ks1, ks2, l1, l2 = jnp.full(6, 1.3), jnp.full(6, 0.7), 0.5, 1.5
-    want = smc.reaching_law(s, ks1, ks2, l1, l2) - smc.reaching_law(s_prev, ks1, ks2, l1, l2)
+    ks1 = jnp.asarray([1.3, 0.9, 2.0, 0.4, 1.1, 0.6])
+    ks2 = jnp.asarray([0.7, 1.4, 0.3, 2.2, 0.5, 0.8])
+    l1, l2 = 0.5, 1.5
+    # NumPy from the definition sig^l(x) = |x|^l sign(x) (equations.md, Definition 1) and
+    # phi_s = -ks1 sig^l1(s) - ks2 sig^l2(s) (C10), not the library's reaching law
+    sig = lambda x, p: np.sign(x) * np.abs(x) ** p
+    phi = lambda x: -np.asarray(ks1) * sig(x, l1) - np.asarray(ks2) * sig(x, l2)
+    want = phi(np.asarray(s)) - phi(np.asarray(s_prev))
     np.testing.assert_allclose(nn.delta_phi_s(s, s_prev, ks1, ks2, l1, l2), want, rtol=1e-14)
+    # by hand, component 0: -1.3 (sqrt(0.3) + sqrt(0.4)) - 0.7 (0.3^1.5 + 0.4^1.5)
+    hand = -1.3 * (0.3**0.5 + 0.4**0.5) - 0.7 * (0.3**1.5 + 0.4**1.5)
+    assert float(nn.delta_phi_s(s, s_prev, ks1, ks2, l1, l2)[0]) == pytest.approx(hand, rel=1e-14)
+
+
+def test_reward_and_td_error_by_their_formulas():
+    """C13 in NumPy: ``R = -r1 ||y_e_prev - asinh(rho / rho_scale)||^2 - r2 mean_k
+    ||asinh(a_k / phi_scale)||^2`` over the control periods ``k`` of the tick, batched;
+    ``delta = R + g V - V_prev``."""
+    rng = np.random.default_rng(4)
+    y = rng.normal(size=(3, 6))
+    rho = rng.normal(0, 0.3, (3, 6))
+    accel = rng.normal(0, 2.0, (3, 4, 6))
+    r1, r2 = 0.7, 0.05
+    got = np.asarray(nn.reward(jnp.asarray(y), jnp.asarray(rho), jnp.asarray(accel), SCALES,
+                               r1, r2))  # fmt: skip
+    e = y - np.arcsinh(rho / np.asarray(SCALES.rho))
+    a = np.arcsinh(accel / np.asarray(SCALES.phi))
+    want = -r1 * (e**2).sum(-1) - r2 * (a**2).sum(-1).mean(-1)
+    assert got.shape == (3,)
+    np.testing.assert_allclose(got, want, rtol=1e-13)
+    # a perfect prediction and no control: zero reward; the reward is never positive
+    zero = nn.reward(jnp.arcsinh(jnp.asarray(rho) / SCALES.rho), jnp.asarray(rho),
+                     jnp.zeros((3, 4, 6)), SCALES, r1, r2)  # fmt: skip
+    np.testing.assert_allclose(zero, 0.0, atol=1e-15)
+    assert np.all(got < 0)
+    r, v, v_prev = rng.normal(size=(3, 5))
+    np.testing.assert_allclose(
+        nn.td_error(jnp.asarray(r), jnp.asarray(v), jnp.asarray(v_prev), 0.9),
+        r + 0.9 * v - v_prev, rtol=1e-14,
+    )  # fmt: skip
+    assert float(nn.td_error(jnp.asarray(1.0), jnp.asarray(2.0), jnp.asarray(0.5), 0.5)) == 1.5
 
 
 # ------------------------------------------------------------------------------- dJ/dk

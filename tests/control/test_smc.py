@@ -540,6 +540,34 @@ def test_saturation_aware_reaching_serves_the_feed_forward_first():
     np.testing.assert_array_equal(f_u, f_0)  # no limits: the same law
     np.testing.assert_array_equal(m_u, m_0)
     assert not np.array_equal(np.asarray(f_a), np.asarray(f_p))  # the limits bind here
+    # The promise, per axis, in accelerations of the nominal (diagonal) chaser: the
+    # unlimited law with zero reaching gains is the feed-forward ff, with the gains ff + r;
+    # with the limits A the command is ff + clip(r, +-(A - |ff|)) where |ff| <= A (the
+    # feed-forward served first; the reaching term keeps its sign, only its size is cut),
+    # and sign(ff) A where it is not. Here (2 N, 0.2 N m) the feed-forward rarely fits; at
+    # 600 N and 5 N m it mostly does and the reaching term is cut.
+    body = sim.params.model.chaser
+    J = np.asarray(body.inertia)
+    assert np.count_nonzero(J - np.diag(np.diagonal(J))) == 0
+    I = np.concatenate([np.diagonal(J), np.full(3, float(body.mass))])
+    z = jnp.zeros(6)
+    f_ff, m_ff, _ = jax.vmap(lambda m: aware.law(m, big, z, z))(meas)
+    acc = lambda f, m: np.concatenate([np.asarray(m), np.asarray(f)], -1) / I
+    ff, r = acc(f_ff, m_ff), acc(f_u, m_u) - acc(f_ff, m_ff)
+    counts = []
+    for f_lim, m_lim in ((2.0, 0.2), (600.0, 5.0)):
+        lim = eqx.tree_at(lambda p: (p.force_limit, p.torque_limit), sim.params,
+                          (jnp.asarray(f_lim), jnp.asarray(m_lim)))  # fmt: skip
+        got = acc(*jax.vmap(lambda m, lim=lim: aware.law(m, lim, *_ks(sim)))(meas)[:2])
+        A = np.concatenate([np.full(3, m_lim), np.full(3, f_lim)]) / I
+        fits = np.abs(ff) <= A
+        room = np.maximum(A - np.abs(ff), 0.0)
+        want = np.where(fits, ff + np.clip(r, -room, room), np.sign(ff) * A)
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12 * A.max())
+        cut = fits & (np.abs(r) > room)
+        assert np.all(np.sign(got - ff)[cut] == np.sign(r)[cut])
+        counts.append((int(fits.sum()), int(cut.sum()), int((~fits).sum())))
+    assert counts[0][2] >= 20 and counts[1][1] >= 15  # both cases occur, many times
 
 
 def _ks(sim):

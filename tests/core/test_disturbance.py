@@ -76,16 +76,25 @@ def test_float32_preserved():
 
 
 def test_module_selects_the_model_by_kind_and_rejects_others():
+    """Each kind against its closed form in NumPy (the random one, which has none, by its
+    properties: bounded by the amplitude, slower than the top frequency, linear in the
+    amplitude, drawn from the key), evaluated over a time grid."""
     key = jax.random.key(3)
-    a, w, ph = jnp.asarray(0.01), jnp.asarray(0.3), jnp.asarray(0.2)
-    t = jnp.asarray(7.0)
-    cases = {
-        "none": np.zeros(6),
-        "sinusoid": dist.sinusoid_disturbance(t, a, w, ph),
-        "constant": np.full(6, 0.01),
-        "random": dist.bounded_random_disturbance(t, key, a),
-    }
-    for kind, want in cases.items():
-        np.testing.assert_array_equal(dist.Disturbance(a, w, ph, key, kind=kind)(t), want)
+    a, w, ph = 0.01, 0.3, 0.2
+    t = np.linspace(0.0, 60.0, 601)
+    call = lambda kind, amp=a, k=key: np.asarray(jax.vmap(
+        dist.Disturbance(jnp.asarray(amp), jnp.asarray(w), jnp.asarray(ph), k, kind=kind)
+    )(jnp.asarray(t)))  # fmt: skip
+    th = w * t + ph
+    sin, cos = np.sin(th), np.cos(th)
+    np.testing.assert_allclose(call("sinusoid"), a * np.stack([sin, cos, -sin, sin, cos, -sin], 1),
+                               rtol=0, atol=1e-15)  # fmt: skip
+    np.testing.assert_array_equal(call("constant"), np.full((t.size, 6), a))
+    np.testing.assert_array_equal(call("none"), np.zeros((t.size, 6)))
+    r = call("random")
+    assert np.all(np.abs(r) <= a) and np.max(np.abs(r)) > 0.3 * a
+    assert np.all(np.abs(np.diff(r, axis=0)) / 0.1 <= 0.2 * a * (1 + 1e-9))
+    np.testing.assert_allclose(call("random", amp=2 * a), 2 * r, rtol=1e-14, atol=0)
+    assert np.max(np.abs(call("random", k=jax.random.key(4)) - r)) > 0.1 * a
     with pytest.raises(ValueError, match="disturbance.kind = 'gust' is invalid"):
-        dist.Disturbance(a, w, ph, key, kind="gust")
+        dist.Disturbance(jnp.asarray(a), jnp.asarray(w), jnp.asarray(ph), key, kind="gust")

@@ -223,9 +223,54 @@ SCALAR_FNS = {
 }
 
 
+def np_S(w):
+    return np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+
+
+def np_ad(xi):
+    """``ad_xi = [[S(w), 0], [S(v), S(w)]]`` (equations.md, Conventions)."""
+    Sw, Sv = np_S(xi[:3]), np_S(xi[3:])
+    return np.block([[Sw, np.zeros((3, 3))], [Sv, Sw]])
+
+
+def np_phi1(A):
+    """``sum_k A^k / (k + 1)! = int_0^1 expm(s A) ds``: the top right block of
+    ``expm([[A, I], [0, 0]])``; the left Jacobian of exp is ``phi1(ad_xi)`` (of so(3):
+    ``phi1(S(w))``), the right one ``phi1(-ad_xi)``."""
+    n = A.shape[0]
+    return sla.expm(np.block([[A, np.eye(n)], [np.zeros((n, n)), np.zeros((n, n))]]))[:n, n:]
+
+
+#: Independent values of every function of SCALAR_FNS (scipy's expm, the series of the
+#: Jacobians, the tables of equations.md); the two round trips are the identity (|w| < pi).
+ORACLES = {
+    "so3_exp": lambda x: sla.expm(np_S(x)),
+    "so3_log": lambda x: x,
+    "so3_left_jacobian": lambda x: np_phi1(np_S(x)),
+    "so3_left_jacobian_inv": lambda x: np.linalg.inv(np_phi1(np_S(x))),
+    "so3_right_jacobian": lambda x: np_phi1(-np_S(x)),
+    "so3_right_jacobian_inv": lambda x: np.linalg.inv(np_phi1(-np_S(x))),
+    "exp": lambda x: sla.expm(np_hat(x)),
+    "log": lambda x: x,
+    "Ad": lambda x: sla.expm(np_ad(x)),
+    "Ad_inv": lambda x: sla.expm(-np_ad(x)),
+    "inverse": lambda x: sla.expm(-np_hat(x)),
+    "ad": np_ad,
+    "coad": lambda x: np_ad(x).T,
+    "left_jacobian": lambda x: np_phi1(np_ad(x)),
+    "left_jacobian_inv": lambda x: np.linalg.inv(np_phi1(np_ad(x))),
+    "right_jacobian": lambda x: np_phi1(-np_ad(x)),
+    "right_jacobian_inv": lambda x: np.linalg.inv(np_phi1(-np_ad(x))),
+}
+
+
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("name", sorted(SCALAR_FNS))
-def test_values_and_gradients_finite_at_singular_points(name, dtype):
+def test_values_and_gradients_at_singular_points_match_the_oracles(name, dtype):
+    """At |w| = 0, 1e-8 and pi - 1e-6 (where the closed forms divide by 0 or lose their
+    digits): values against :data:`ORACLES`, and the gradient of ``sum(f W)`` (and its
+    forward-mode Jacobian) against central differences of the oracle (h = 1e-5; the round
+    trips: their exact gradient ``W``)."""
     n, fn = SCALAR_FNS[name]
     axis = np.array([0.48, -0.6, 0.64])
     pts = []
@@ -236,7 +281,7 @@ def test_values_and_gradients_finite_at_singular_points(name, dtype):
             x[3:] = [0.3, -1.2, 2.0]
         pts.append(x)
     X = jnp.asarray(np.array(pts), dtype)
-    W = jnp.asarray(np.random.default_rng(0).normal(size=fn(X[0]).shape), dtype)
+    W = np.random.default_rng(0).normal(size=ORACLES[name](pts[0]).shape)
 
     @jax.jit
     def all_derivatives(X, W):
@@ -246,10 +291,27 @@ def test_values_and_gradients_finite_at_singular_points(name, dtype):
             jax.vmap(jax.jacfwd(fn))(X),
         )
 
-    vals, grads, jacs = all_derivatives(X, W)
+    vals, grads, jacs = all_derivatives(X, jnp.asarray(W, dtype))
     assert vals.dtype == dtype and grads.dtype == dtype
-    for arr in (vals, grads, jacs):
-        assert bool(jnp.all(jnp.isfinite(arr))), (name, dtype, arr)
+    # float32: rounding of the inputs (|x| ~ 3, ulp 2.4e-7) through derivatives of O(10)
+    tol = 1e-12 if dtype == jnp.float64 else 2e-5
+    h = 1e-5
+    for x, v, g, J in zip(pts, vals, grads, jacs, strict=True):
+        want = ORACLES[name](x)
+        scale = max(1.0, np.abs(want).max())
+        np.testing.assert_allclose(v, want, rtol=0, atol=tol * scale, err_msg=name)
+        if name in ("so3_log", "log"):
+            fd_J = np.eye(n)  # d/dx log(exp(x)) = I
+        else:
+            cols = [(ORACLES[name](x + h * e) - ORACLES[name](x - h * e)) / (2 * h)
+                    for e in np.eye(n)]  # fmt: skip
+            fd_J = np.stack(cols, axis=-1)  # [..., n]
+        fd_g = np.tensordot(W, fd_J, axes=W.ndim)
+        gscale = max(1.0, np.abs(fd_J).max())
+        gtol = 1e-8 if dtype == jnp.float64 else 1e-3
+        np.testing.assert_allclose(J, fd_J, rtol=0, atol=gtol * gscale, err_msg=name)
+        np.testing.assert_allclose(g, fd_g, rtol=0, atol=gtol * gscale * np.abs(W).sum(),
+                                   err_msg=name)  # fmt: skip
 
 
 def test_grad_matches_finite_differences():
@@ -410,3 +472,21 @@ def test_right_jacobian_inv_series_has_its_order(order):
     np.testing.assert_allclose(lie.right_jacobian_inv_series(x, x, order), x, atol=1e-15)
     with pytest.raises(ValueError, match="order"):
         lie.right_jacobian_inv_series(x, x, 10)
+
+
+def test_compose_is_the_matrix_product_batched_and_broadcast():
+    """``compose(T1, T2) = T1 T2`` (NumPy), over a batch and with a single pose broadcast
+    against a batch; ``compose(T, inverse(T)) = I``; exp of a sum of twists that commute
+    (the same axis, screws parallel) is the composition of their exps."""
+    rng = np.random.default_rng(11)
+    T1 = np.asarray(exp_b(jnp.asarray(random_twists(8, rng))))
+    T2 = np.asarray(exp_b(jnp.asarray(random_twists(8, rng))))
+    np.testing.assert_allclose(lie.compose(jnp.asarray(T1), jnp.asarray(T2)), T1 @ T2, atol=1e-13)
+    np.testing.assert_allclose(lie.compose(jnp.asarray(T1[0]), jnp.asarray(T2)), T1[0] @ T2,
+                               atol=1e-13)  # fmt: skip
+    np.testing.assert_allclose(lie.compose(jnp.asarray(T1), lie.inverse(jnp.asarray(T1))),
+                               np.broadcast_to(np.eye(4), T1.shape), atol=1e-12)  # fmt: skip
+    xi = np.array([0.3, -0.2, 0.5, 0.6, -0.4, 1.0])
+    a, b = lie.exp(jnp.asarray(0.4 * xi)), lie.exp(jnp.asarray(0.6 * xi))
+    np.testing.assert_allclose(lie.compose(a, b), sla.expm(np_hat(xi)), atol=1e-13)
+    assert not np.allclose(T1[-1] @ T2[-1], T2[-1] @ T1[-1])  # the order matters (rotations)

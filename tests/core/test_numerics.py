@@ -131,3 +131,28 @@ def test_atan2_matches_numpy_in_every_octant(dtype):
     ok = (r2 < float(fin.max) / 4) & (r2 > float(fin.tiny) / eps)  # x^2 + y^2 in the dtype's range
     np.testing.assert_allclose(dy[ok], (x64 / r2)[ok], rtol=8 * eps)
     np.testing.assert_allclose(dx[ok], (-y64 / r2)[ok], rtol=8 * eps)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_safe_sqrt_and_safe_norm_values_and_gradients_including_zero(dtype):
+    """Values: NumPy's sqrt and norm. Gradients: ``1 / (2 sqrt x)`` and ``x / |x|`` away
+    from 0 (closed forms); at 0 (and below ``tiny``) the value is 0 with a zero gradient,
+    where ``jnp.sqrt`` / ``jnp.linalg.norm`` give inf or NaN."""
+    from rvdjax.core.numerics import safe_norm, safe_sqrt
+
+    tiny = float(jnp.finfo(dtype).tiny)
+    x2 = jnp.asarray([0.0, 0.5 * tiny, 1e-20, 0.25, 4.0, 9.0], dtype)
+    v, g = jax.vmap(jax.value_and_grad(safe_sqrt))(x2)
+    np.testing.assert_allclose(v[2:], np.sqrt(np.asarray(x2[2:], np.float64)), rtol=1e-6)
+    np.testing.assert_allclose(g[2:], 0.5 / np.sqrt(np.asarray(x2[2:], np.float64)), rtol=1e-6)
+    assert v.dtype == dtype and np.all(np.asarray(v[:2]) == 0) and np.all(np.asarray(g[:2]) == 0)
+    assert not np.isfinite(float(jax.grad(jnp.sqrt)(jnp.asarray(0.0, dtype))))  # what it avoids
+    x = jnp.asarray([[0.0, 0.0, 0.0], [3.0, -4.0, 0.0], [1e-3, 2e-3, -2e-3]], dtype)
+    v, g = jax.vmap(jax.value_and_grad(safe_norm))(x)
+    xn = np.asarray(x, np.float64)
+    np.testing.assert_allclose(v, np.linalg.norm(xn, axis=1), rtol=1e-6)
+    np.testing.assert_allclose(g[1:], xn[1:] / np.linalg.norm(xn[1:], axis=1)[:, None], rtol=1e-6)
+    np.testing.assert_array_equal(g[0], 0.0)
+    assert np.all(np.isnan(np.asarray(jax.grad(jnp.linalg.norm)(x[0]))))
+    # over another axis, batched
+    np.testing.assert_allclose(safe_norm(x, axis=0), np.linalg.norm(xn, axis=0), rtol=1e-6)

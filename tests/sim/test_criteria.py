@@ -48,9 +48,13 @@ def test_on_surface_starts_docked_and_stays_there_without_noise(runs):
     assert np.linalg.norm(main.rel_position[0]) > 1.0
     floor = criteria.noise_floor(surf)
     band, how = criteria.reach_band(scn, floor)
-    np.testing.assert_allclose(
-        band, np.maximum(np.max(np.abs(surf.s_true), axis=0), criteria.sampling_floor(scn))
-    )
+    # the sampled reaching law's floor, (dt ks1_i / 2)^(1 / (1 - l1)) (module doc of
+    # rvdjax.sim.criteria; the 2-cycle below), written out
+    c = scn.controller
+    sampling = (dt * np.asarray(c.ks1) / 2.0) ** (1.0 / (1.0 - c.l1))
+    np.testing.assert_allclose(band, np.maximum(np.max(np.abs(surf.s_true), axis=0), sampling),
+                               rtol=1e-14)  # fmt: skip
+    assert np.all(band == np.max(np.abs(surf.s_true), axis=0))  # above the sampling floor
     assert "noise floor" in how
 
 
@@ -64,8 +68,9 @@ def test_noise_floor_is_where_a_converged_run_sits(runs):
     half = main.t >= 0.8 * HORIZON  # settled by about 5.5 s
     pos = np.linalg.norm(main.rel_position[half], axis=1)
     att = main.attitude_error[half]
-    assert 0.5 < np.sqrt(np.mean(pos**2)) / floor["position_rms"] < 2.0
-    assert 0.5 < np.sqrt(np.mean(att**2)) / floor["attitude_rms"] < 2.0
+    # within 30 % (measured: 0.80 and 0.88, key 0; the last 2 s are ~200 correlated samples)
+    assert 0.7 < np.sqrt(np.mean(pos**2)) / floor["position_rms"] < 1.3
+    assert 0.7 < np.sqrt(np.mean(att**2)) / floor["attitude_rms"] < 1.3
     # the band is the surface run's max |s_true_i| (above the sampling floor here)
     band, _ = criteria.reach_band(scn, floor)
     np.testing.assert_allclose(band, np.max(np.abs(surf.s_true), axis=0), rtol=1e-12)
@@ -102,3 +107,11 @@ def test_explicit_reach_band_and_missing_floor():
     assert band.tolist() == [0.2] * 6 and how == "criteria.reach_band"
     with pytest.raises(ValueError, match="noise floor"):
         criteria.reach_band(Scenario.paper(), None)
+    # a floor below the sampled law's: the band is (dt ks1_i / 2)^(1 / (1 - l1)), by hand
+    scn = Scenario.paper().with_overrides(["controller.ks1=[1,1,1,2,2,2]", "sim.dt=0.02"])
+    band, _ = criteria.reach_band(scn, {"s_band": np.full(6, 1e-9)})
+    l1 = scn.controller.l1
+    np.testing.assert_allclose(band, [0.01 ** (1 / (1 - l1))] * 3 + [0.02 ** (1 / (1 - l1))] * 3,
+                               rtol=1e-14)  # fmt: skip
+    band, _ = criteria.reach_band(scn, {"s_band": np.full(6, 0.5)})  # the noise floor's
+    np.testing.assert_array_equal(band, np.full(6, 0.5))

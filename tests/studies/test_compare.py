@@ -132,6 +132,33 @@ def test_claim_verdicts_follow_the_paired_ci(shift, verdict):
 # --------------------------------------------------------------------------- end to end
 
 
+def _expected_verdict(c, m):
+    """A claim's verdict from its own numbers in metrics.json (the rules of the module doc:
+    the Wilson interval of the settled share against 90 %, the paired difference's 95 % CI
+    against 0, chattering that is not there, censored settling times)."""
+    if c["metric"] == "s_settling_time":
+        lo, hi = c["nn_smc_share_ci"]
+        return "reproduced" if lo >= 0.9 else "not reproduced" if hi < 0.9 else "inconclusive"
+    lo, hi = c["difference"]["ci"]
+    v = (
+        "not testable (no finite pairs)" if lo is None
+        else "reproduced" if hi < 0 else "contradicted" if lo > 0 else "not significant"
+    )  # fmt: skip
+    if c["metric"] == "force_chattering":
+        smc_lo = m["stats"]["smc"]["force_chattering"]["ci"][0]
+        if v == "reproduced" and not (smc_lo is not None and smc_lo > 0):
+            v = "partly reproduced (SMC does not chatter)"
+    if c["metric"] == "settling_time":
+        per = m["stats"]
+        settled = {k: per[k]["settling_time"]["n"] for k in ("smc", "nn_smc")}  # finite
+        if min(settled.values()) < 0.5 * m["n"]:
+            v = (
+                f"inconclusive (settled: SMC {settled['smc']}/{m['n']}, NN-SMC "
+                f"{settled['nn_smc']}/{m['n']}; fewer than half of one controller's rollouts)"
+            )
+    return v
+
+
 def test_compare_quick_writes_figures_and_metrics_and_reloads_its_checkpoint(tmp_path):
     # one test (one worker under xdist): the reload reuses the compiled rollouts
     out = tmp_path / "a"
@@ -152,12 +179,8 @@ def test_compare_quick_writes_figures_and_metrics_and_reloads_its_checkpoint(tmp
             if st["mean"] is not None:
                 assert st["ci"][0] <= st["mean"] <= st["ci"][1]
     assert len(m["claims"]) == 4
-    allowed = {"reproduced", "contradicted", "not significant", "not reproduced",
-               "inconclusive", "not testable (no finite pairs)"}  # fmt: skip
     for c in m["claims"]:
-        assert c["measured"] and (
-            c["verdict"] in allowed or c["verdict"].startswith("inconclusive (settled:")
-        ), c["verdict"]
+        assert c["measured"] and c["verdict"] == _expected_verdict(c, m), (c["claim"], c["verdict"])
     assert m["criteria"]["note"].startswith("criteria: settled < 0.1 m / 0.05 rad")
     tr = m["training"]["estimator"]["heldout"]
     assert tr["trained"] < tr["init"]

@@ -419,6 +419,31 @@ def test_summary_matches_numpy_over_results(run_dir):
         np.testing.assert_array_equal(env[f"attitude_error_p{p}"], np.percentile(att, p, 0))
 
 
+def test_load_results_reads_the_stored_sweep_back(run_dir, tmp_path):
+    """``load_results`` of the reference sweep's directory: the arrays of results.npz and
+    envelope.npz, summary.json and the manifest's fields, read here with NumPy and json;
+    the scenario is the one that ran; a directory that is not a sweep is refused by name."""
+    out, res = run_dir
+    back = montecarlo.load_results(out)
+    r = _npz(out / "results.npz")
+    assert sorted(back.metrics) == sorted(r)
+    for k, v in r.items():
+        np.testing.assert_array_equal(back.metrics[k], v, err_msg=k)
+    assert back.summary == json.loads((out / "summary.json").read_text())
+    env = _npz(out / "envelope.npz")
+    assert sorted(back.envelope) == sorted(env)
+    for k, v in env.items():
+        np.testing.assert_array_equal(back.envelope[k], v, err_msg=k)
+    assert (back.n, back.seed, back.chunk_size) == (N, SEED, CS)
+    assert back.config_hash == res.config_hash and back.controller == res.controller
+    assert back.scenario == SCN and back.out == out
+    for k in ("failed", "docked", "success"):
+        np.testing.assert_array_equal(back.classes[k], r[k])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(montecarlo.MonteCarloError, match="not a finished Monte Carlo sweep"):
+        montecarlo.load_results(tmp_path / "empty")
+
+
 def test_summarize_counts_failed_rollouts_and_excludes_them():
     rng = np.random.default_rng(0)
     n = 12

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from rvdjax.config import ConfigError, Scenario, preset
-from rvdjax.control import smc
+from rvdjax.control import networks, smc
 from rvdjax.core import dynamics
 from rvdjax.sim import build, closed_loop
 from rvdjax.studies import nn_training
@@ -75,3 +75,106 @@ def test_the_dataset_sees_what_the_guided_delayed_controller_saw():
     with pytest.raises(ConfigError, match="guidance.enabled") as e:
         nn_training.gradient_agreement(scn, None)
     assert e.value.path == "guidance.enabled"
+
+
+# ------------------------------------------------------------------ the three losses
+
+
+def _np_mlp(p, x):
+    """One sigmoid hidden layer, linear output, optional linear skip (equations.md C11)."""
+    p = jax.tree.map(np.asarray, p)
+    h = 1.0 / (1.0 + np.exp(-(x @ p["hidden"]["kernel"] + p["hidden"]["bias"])))
+    y = h @ p["output"]["kernel"] + p["output"]["bias"]
+    return y + x @ p["skip"]["kernel"] if "skip" in p else y
+
+
+def _random_nets(key, hidden=4):
+    nets = networks.init_networks(key, hidden, build.nn_scales(SCN))
+    leaves, tree = jax.tree.flatten((nets.gain, nets.estimator, nets.critic))
+    keys = jax.random.split(jax.random.fold_in(key, 1), len(leaves))
+    leaves = [0.5 * jax.random.normal(k, x.shape) for k, x in zip(keys, leaves, strict=True)]
+    return networks.Networks(*jax.tree.unflatten(tree, leaves), nets.scales)
+
+
+def test_the_three_losses_against_numpy():
+    """``estimator_loss``, ``td_loss`` (residual and semi-gradient) and ``gain_loss`` on
+    random networks and samples, against NumPy written from their definitions; the
+    semi-gradient's gradient against central differences with the bootstrap held fixed."""
+    nets = _random_nets(jax.random.key(2))
+    rng = np.random.default_rng(0)
+    R, T = 2, 5
+    x = rng.normal(size=(R, T, networks.N_FEATURES))
+    target = rng.normal(size=(R, T, 6))
+    got = float(nn_training.estimator_loss(nets.estimator, jnp.asarray(x), jnp.asarray(target)))
+    assert got == pytest.approx(np.mean(np.sum((_np_mlp(nets.estimator, x) - target) ** 2, -1)),
+                                rel=1e-13)  # fmt: skip
+
+    rew, g = rng.normal(size=(R, T - 1)), 0.8
+    V = lambda critic: _np_mlp(critic, x)[..., 0]
+    td = lambda vn, vp: np.mean((rew + g * vn - vp) ** 2)
+    v0 = V(nets.critic)
+    args = (nets, jnp.asarray(x), jnp.asarray(rew), g)
+    d = jax.tree.map(lambda a: rng.normal(size=a.shape), nets.critic)
+    h = 1e-6
+    vp = V(jax.tree.map(lambda a, b: np.asarray(a) + h * b, nets.critic, d))
+    vm = V(jax.tree.map(lambda a, b: np.asarray(a) - h * b, nets.critic, d))
+    fds = {  # the semi-gradient holds the bootstrap V(t) at the current critic
+        False: (td(vp[:, 1:], vp[:, :-1]) - td(vm[:, 1:], vm[:, :-1])) / (2 * h),
+        True: (td(v0[:, 1:], vp[:, :-1]) - td(v0[:, 1:], vm[:, :-1])) / (2 * h),
+    }
+    for semi, fd in fds.items():
+        loss, gr = jax.value_and_grad(nn_training.td_loss)(nets.critic, *args, semi_gradient=semi)
+        assert float(loss) == pytest.approx(td(v0[:, 1:], v0[:, :-1]), rel=1e-13)
+        ad = sum(
+            float(np.sum(np.asarray(a) * b))
+            for a, b in zip(jax.tree.leaves(gr), jax.tree.leaves(d), strict=True)
+        )
+        assert ad == pytest.approx(fd, rel=1e-6), (semi, ad, fd)
+    assert abs(fds[True] - fds[False]) > 1e-3 * abs(fds[False])  # two different gradients
+
+    # gain_loss: u = G(x), ks = ks0 (floor + (cap - floor) logistic(z0 + u)), phi_s of the
+    # new gains replaces the phi feature, J = 1/2 |E(x')|^2, mean(J - w_v V(x') + reg/2 |u|^2)
+    sc = {k: np.asarray(getattr(nets.scales, k)) for k in ("rho", "s", "phi")}
+    smp = {k: rng.normal(0, 0.5, (R, T, 6)) for k in ("rho", "rho_prev", "s", "s_prev",
+                                                       "phi_prev")}  # fmt: skip
+    smp["x"] = x
+    ks0_1, ks0_2 = np.array([1.0, 2, 3, 1, 2, 3]), np.array([0.5, 1, 1.5, 2, 2.5, 3])
+    floor, cap, w_v, reg, l1, l2 = 0.2, 3.0, 0.3, 0.01, 0.5, 1.5
+    u = _np_mlp(nets.gain, x)
+    z0 = np.log((1 - floor) / (cap - 1))
+    band = lambda uu, k0: k0 * (floor + (cap - floor) / (1 + np.exp(-(z0 + uu))))
+    sig = lambda v, p: np.sign(v) * np.abs(v) ** p
+    phi = -band(u[..., :6], ks0_1) * sig(smp["s"], l1) - band(u[..., 6:], ks0_2) * sig(smp["s"], l2)
+    n = lambda v, k: np.arcsinh(v / sc[k])
+    xe = np.concatenate(
+        [n(smp["rho"], "rho"), n(smp["rho_prev"], "rho"), n(smp["s"], "s"),
+         n(smp["s_prev"], "s"), n(phi, "phi"), n(smp["phi_prev"], "phi")], -1
+    )  # fmt: skip
+    J = 0.5 * np.sum(_np_mlp(nets.estimator, xe) ** 2, -1)
+    want = np.mean(J - w_v * _np_mlp(nets.critic, xe)[..., 0] + 0.5 * reg * np.sum(u * u, -1))
+    got = nn_training.gain_loss(
+        nets.gain, nets, {k: jnp.asarray(v) for k, v in smp.items()}, jnp.asarray(ks0_1),
+        jnp.asarray(ks0_2), tuple(jnp.asarray(v) for v in (floor, cap, w_v, reg, l1, l2)),
+    )  # fmt: skip
+    assert float(got) == pytest.approx(want, rel=1e-12)
+
+
+# a constant (zero) estimator gradient has no correlation (NumPy warns, gives NaN), and a 1 s
+# run has no tick at t >= 4 s (an empty mean)
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_gradient_agreement_reports_a_fresh_estimator_as_blind_to_the_gains():
+    """A fresh estimator is the persistence model (its prediction does not depend on the
+    reaching control): its dJ/dks is exactly 0 at every tick, while the simulator's gradient
+    of the true next-tick error is finite and nonzero; the tick count is rollouts x
+    ceil(ticks / every)."""
+    scn = SCN.with_overrides(["sim.horizon=1.0", 'sim.solver="euler"', "nn.hidden=3"])
+    nets = networks.init_networks(jax.random.key(0), 3, build.nn_scales(scn))
+    out = nn_training.gradient_agreement(scn, nets, n_rollouts=1, every=4, n_noise=1, seed=5)
+    T = round(scn.sim.horizon / (scn.nn.period_steps * scn.sim.dt)) - 2  # samples' ticks
+    assert out["ticks"] == -(-T // 4) and out["noise_draws"] == 1
+    a = out["all"]
+    assert a["n"] == out["ticks"] and a["median_abs_estimator"] == 0.0
+    assert a["median_cosine"] == 0.0
+    assert np.isfinite(a["median_abs_true"]) and a["median_abs_true"] > 0
+    assert np.all(np.isnan(a["correlation_per_component"]))
+    assert out["t>=4s"]["n"] == 0 and out["t<2s"]["n"] == a["n"]

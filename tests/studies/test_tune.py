@@ -9,6 +9,7 @@ compiles once per worker.
 
 import json
 import math
+import types
 
 import equinox as eqx
 import jax
@@ -79,6 +80,18 @@ def _loss_central(problem, theta, direction, h):
 
 def _checkpoint_arrays(path):
     return checkpoint.load(path, format=tune.FORMAT, version=tune.FORMAT_VERSION)
+
+
+def _assert_best_validated_is_returned(m):
+    """The returned parameters are the best validated iterate: their final validation (the
+    same seed and rollouts as every validation) is the least objective of the history, at
+    the recorded best step. (``final <= initial`` alone holds by construction: the best kept
+    starts at the initial parameters.)"""
+    val = [r for r in m["history"]["validation"] if r["objective"] is not None]
+    best = min(val, key=lambda r: r["objective"])
+    assert m["best_validation_step"] == best["step"]
+    assert m["validation_objective_final"] == pytest.approx(best["objective"], rel=1e-12)
+    return val
 
 
 # The order matters for speed only: pytest-xdist hands the first tests out round-robin, so
@@ -153,7 +166,8 @@ def test_gradient_is_exact_and_tuning_steps_are_finite_and_resumable(tmp_path, m
     assert m["training_rollouts"] == 4 * 2
     for k in ("validation_objective_initial", "validation_objective_final"):
         assert math.isfinite(m[k]) and m[k] > 0
-    assert m["validation_objective_final"] <= m["validation_objective_initial"]  # best kept
+    val = _assert_best_validated_is_returned(m)
+    assert val[0]["objective"] == m["validation_objective_initial"]
     # interrupted after 2 steps, then resumed with the same arguments
     part = tune.run(SCN, out=tmp_path / "b", max_steps=2, progress=False, quiet=True)
     assert part.metrics["done"] == 2 and not part.metrics["finished"]
@@ -224,7 +238,7 @@ def test_gradient_free_baselines_spend_the_same_budget(tmp_path, method):
     m = res.metrics
     assert m["unit"] == "generation" and m["done"] == 2
     assert m["training_rollouts"] == scn.tune.steps * scn.tune.batch
-    assert m["validation_objective_final"] <= m["validation_objective_initial"]
+    _assert_best_validated_is_returned(m)
     assert (tmp_path / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
@@ -233,8 +247,9 @@ def test_early_stopping(tmp_path):
     res = tune.run(scn, method="random", out=None, progress=False, quiet=True)
     assert res.metrics["stopped_early"] and res.metrics["done"] == 1
     assert "no improvement" in res.metrics["stop_reason"]
-    # nothing improved by 90 %: the initial parameters are returned (or a better validated one)
-    assert res.metrics["validation_objective_final"] <= res.metrics["validation_objective_initial"]
+    # nothing improved by 90 %: the best validated parameters are returned (the initial ones
+    # or a better validated one)
+    _assert_best_validated_is_returned(res.metrics)
     # the same rule firing at the last validation is not an early stop (one generation of 2)
     last = tune.run(scn.with_overrides(["tune.steps=2"]), method="random", out=None,
                     progress=False, quiet=True).metrics  # fmt: skip
@@ -410,6 +425,16 @@ def test_antithetic_pairs_per_rollout_gradients_and_accumulation():
     np.testing.assert_allclose(grf.mean(0), g2f, rtol=1e-10, atol=1e-12 * np.abs(g2f).max())
     with pytest.raises(tune.TuneError, match="signs must be 2 values"):
         tune.loss_and_grad(theta, problem, KEY, pair, ONE, signs=[1.0, 0.5])
+    # lower_loss_and_grad: the same program for these arguments, lowered (not compiled
+    # here: a second compile of the gradient); its outputs' shapes and dtypes are those of
+    # loss_and_grad's (one device: no padding), its arguments the batch asked for
+    lowered, args = tune.lower_loss_and_grad(theta, problem, KEY, pair, ONE, signs=signs)
+    out = tune.loss_and_grad(theta, problem, KEY, pair, ONE, signs=signs)
+    info = jax.tree.leaves(lowered.out_info)
+    assert [(i.shape, i.dtype) for i in info] == [(x.shape, x.dtype) for x in jax.tree.leaves(out)]
+    pairs = [np.asarray(a).tolist() for a in args if np.shape(a) == (2,)]
+    assert [0, 0] in pairs and [1.0, -1.0] in pairs  # the rollouts and their signs
+    assert jax.tree.structure(lowered.out_info) == jax.tree.structure(out)
     # one step of 2 accumulated antithetic micro-batches
     t = SCN.with_overrides(["tune.antithetic=true", "tune.accumulate=2"]).tune
     run = GradientRun(problem, theta, t)
@@ -474,3 +499,71 @@ def test_corridor_term_is_the_lateral_excess_inside_the_keep_out_sphere():
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-300)
     assert got[0] == 0.0 and got[1] > 0.6 and got[2] > 0.2 and got[3] < 1e-30
     assert got[4] < 0.02 * 0.01  # docked: under a hundredth of its lateral offset
+
+
+# The optimisation loops on a problem whose optimum is known: the loops call the objective
+# through ``loop.loss_and_grad`` / ``loop.population_objective``, which these tests replace
+# by a quadratic in the free parameters (no rollout, nothing but the loop compiles).
+_C = {"a": np.array([0.7, -0.4, 0.25]), "b": np.array(-0.6)}
+_S = {"a": np.array([1.0, 3.0, 10.0]), "b": np.array(2.0)}
+
+
+def _quadratic(theta):
+    """``f = 1 + sum_i s_i (theta_i - c_i)^2``: minimum 1 at ``c`` (positive, as the tuning
+    objective is: the loop divides by the initial validation objective)."""
+    return 1.0 + sum(jnp.sum(_S[k] * (theta[k] - _C[k]) ** 2) for k in _C)
+
+
+def _fake_loss_and_grad(theta, problem, base_key, indices, scale, *, signs=None, devices=None):
+    B = np.asarray(indices).size
+    f, g = jax.value_and_grad(_quadratic)(theta)
+    g = jax.tree.map(lambda x: x / scale, g)
+    return (f / scale, (jnp.full(B, f), jnp.zeros((B, 8)))), g
+
+
+def _fake_population_objective(thetas, problem, base_key, indices, *, devices=None):
+    f = jax.vmap(_quadratic)(thetas)
+    return jnp.broadcast_to(f[:, None], (f.shape[0], np.asarray(indices).size))
+
+
+def _drive(state, units):
+    """``tune.run``'s loop without rollouts: start, advance, validate every
+    ``validate_every`` units (the objective is deterministic: validation is the quadratic)."""
+    v = lambda: np.full(2, float(_quadratic(state.current())))
+    state.start(v())
+    while state.done < units and not state.stopped:
+        state.advance()
+        if state.done % state.validate_every == 0 or state.done == units:
+            state.record_validation(v())
+    return state
+
+
+@pytest.mark.parametrize("method", ["gradient", "cmaes", "random"])
+def test_the_loops_find_the_known_minimum_of_a_quadratic(monkeypatch, method):
+    """Adam (cosine schedule, clipped), CMA-ES and the (1 + lambda) search reach the
+    quadratic's minimiser from 0 within a tolerance, the kept iterate is strictly better
+    than the start, and it is the best validated one."""
+    from rvdjax.studies.tune import loop
+
+    monkeypatch.setattr(loop, "loss_and_grad", _fake_loss_and_grad)
+    monkeypatch.setattr(loop, "population_objective", _fake_population_objective)
+    theta0 = {"a": jnp.zeros(3), "b": jnp.zeros(())}
+    problem = types.SimpleNamespace(what="gains")
+    common = ["tune.batch=2", "tune.patience=0", "tune.validate_every=8", "tune.clip_norm=1"]
+    if method == "gradient":
+        t = SCN.with_overrides(
+            common + ["tune.learning_rate=0.1", 'tune.lr_schedule="cosine"', "tune.steps=400"]
+        ).tune
+        state, units, tol = loop.GradientRun(problem, theta0, t), t.steps, 1e-6
+    else:
+        t = SCN.with_overrides(common + ["tune.population=8", "tune.baseline_sigma=0.3"]).tune
+        state, units = loop.SearchRun(problem, theta0, t, method), 150
+        tol = 1e-6 if method == "cmaes" else 2e-2  # the search: its last sigma
+    _drive(state, units)
+    best = state.best_theta
+    for k in _C:
+        np.testing.assert_allclose(np.asarray(best[k]), _C[k], rtol=0, atol=tol, err_msg=k)
+    f0, f1 = float(_quadratic(theta0)), float(_quadratic(best))
+    assert f1 < f0 and f1 - 1.0 < 1e-3 * (f0 - 1.0)
+    vals = [r["objective"] for r in state.history["validation"]]
+    assert state.best == min(vals) == pytest.approx(f1, rel=1e-12)
