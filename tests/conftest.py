@@ -62,7 +62,17 @@ jax.config.update("jax_enable_x64", True)
 # The persistent cache serves the subprocesses only (module doc).
 jax.config.update("jax_enable_compilation_cache", False)
 
+from hypothesis import settings  # noqa: E402
+
 import rvdjax  # noqa: E402,F401
+
+# Hypothesis: in CI (``CI=true``, as ``.ci/run`` is run) the examples are derandomised (a
+# fixed seed per test, no example database), so a run draws the same examples as the last
+# one and a failure reproduces; ``--hypothesis-profile=ci`` gives the same draws locally, and
+# ``--hypothesis-seed=N`` fixes a seed of one's own (README, "Quick start").
+settings.register_profile("ci", derandomize=True, database=None, print_blob=True)
+if os.environ.get("CI", "").lower() in ("true", "1"):
+    settings.load_profile("ci")
 
 # Python's cyclic garbage collector (module doc): what is imported by now lives for the whole
 # run, so it is moved out of the collected generations, and the youngest generation is
