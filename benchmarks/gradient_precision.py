@@ -1,7 +1,8 @@
 """Precision of the float32 gradient: ``jax.value_and_grad`` of the bench's tuning objective
 (``rvdjax.bench.objective``, checkpointed) with respect to the SMC gains, in float32 by each
 engine, against the float64 gradient on the same keys, at several horizons. One CPU device;
-writes ``gradient_precision.{json,md}``::
+writes ``gradient_precision.{json,md}`` (``gradient_precision_<preset>.*`` for another
+preset)::
 
     python benchmarks/gradient_precision.py --out out/bench             # about 5 min on 2 cores
     python benchmarks/gradient_precision.py --preset realistic --batch 32 --horizons 100
@@ -90,7 +91,9 @@ def main(argv=None) -> int:
             ],
         ),
     ]
-    return common.report(args.out, "gradient_precision", data, "\n".join(md))
+    # the paper's results as gradient_precision.*, another preset's under its name
+    name = "gradient_precision" if args.preset == "paper" else f"gradient_precision_{args.preset}"
+    return common.report(args.out, name, data, "\n".join(md))
 
 
 if __name__ == "__main__":
