@@ -38,3 +38,20 @@ def test_ci_builds_a_fresh_environment_and_runs_the_readme_command_once():
     assert lines.count(readme_cmd) == 1
     installs = [ln for ln in lines if re.search(r"pip install\b.*-e\b", ln)]
     assert installs == [readme_cmd]  # the checkout is installed once
+
+
+def test_runtime_shape_checking_is_on(request):
+    """With ``--jaxtyping-packages`` (pyproject's addopts) the annotated functions are
+    checked at each call: a wrong shape is a type-check error, not a silent broadcast."""
+    import jax.numpy as jnp
+    import pytest
+
+    from rvdjax.control import networks
+
+    if not request.config.getoption("jaxtyping_packages"):
+        pytest.skip("run without --jaxtyping-packages")
+    with pytest.raises(TypeError, match="momentum_update"):  # [6] where [12] is annotated
+        networks.momentum_update(jnp.ones(6), jnp.ones(6), jnp.ones(6), 0.5, 0.3)
+    assert networks.momentum_update(jnp.ones(12), jnp.ones(12), jnp.ones(12), 0.5, 0.3).shape == (
+        12,
+    )

@@ -207,12 +207,13 @@ def sliding_time_bound(
 
 
 def sampled_stability_margin(
-    s: Float[Array, "... 6"],
-    dt: Real[ArrayLike, ""],
-    ks2: Real[ArrayLike, "*6"],
-    l2: Real[ArrayLike, ""],
-) -> Float[Array, "... 6"]:
-    """``dt ks2 |s|^(l2-1)``: the discrete reaching law diverges where this exceeds 2."""
+    s: Float[ArrayLike, "..."],
+    dt: Real[ArrayLike, "..."],
+    ks2: Real[ArrayLike, "..."],
+    l2: Real[ArrayLike, "..."],
+) -> Float[Array, "..."]:
+    """``dt ks2 |s|^(l2-1)``: the discrete reaching law diverges where this exceeds 2
+    (elementwise, broadcast: e.g. ``s [6]`` with ``ks2 [6]``, or scalars over a grid)."""
     return dt * ks2 * nonneg_pow(jnp.abs(s), l2 - 1.0)
 
 
@@ -240,8 +241,9 @@ class FixedTimeSMC(Controller):
         plan = Plan(z3, z3, zero, jnp.ones((), dtype))
         return GuidedState(z, ks1, ks2, plan, jnp.zeros((), bool))
 
-    def plan(self, meas: Measurement, state: GuidedState, params: SMCParams) -> Plan:
-        """The state's plan, or (at the first sample) the transfer from this measurement:
+    def plan(self, meas: Measurement, state: ControllerState, params: SMCParams) -> Plan:
+        """The state's plan (``state``: one with ``plan`` and ``planned``, a ``GuidedState``
+        or the NN-SMC's state), or (at the first sample) the transfer from this measurement:
         ``q0 = p_h - p_D``, ``v0 = R_h sigma_v`` (target frame)."""
         g = params.guidance
         q0 = meas.rel.p - g.D[:3, 3]

@@ -28,7 +28,7 @@ import math
 from collections.abc import Callable, Sequence
 
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from rvdjax.core import numerics
 
@@ -177,7 +177,7 @@ def _coef_d(t2):
 # SO(3)
 
 
-def so3_hat(w: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:
+def so3_hat(w: Float[ArrayLike, "... 3"]) -> Float[Array, "... 3 3"]:
     """Skew-symmetric matrix ``S(w)`` with ``S(w) u = w x u``. ``[..., 3] -> [..., 3, 3]``."""
     w = _check_last(w, 3, "so3_hat", "a rotation vector")
     x, y, z = w[..., 0], w[..., 1], w[..., 2]
@@ -192,7 +192,7 @@ def so3_hat(w: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:
     )
 
 
-def so3_vee(W: Float[Array, "... 3 3"]) -> Float[Array, "... 3"]:
+def so3_vee(W: Float[ArrayLike, "... 3 3"]) -> Float[Array, "... 3"]:
     """Inverse of ``so3_hat`` (of the skew part of ``W``). ``[..., 3, 3] -> [..., 3]``."""
     W = _check_square(W, 3, "so3_vee", "a 3x3 matrix")
     return 0.5 * jnp.stack(
@@ -205,7 +205,7 @@ def _sq(v):
     return jnp.sum(v * v, axis=-1)
 
 
-def so3_exp(phi: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:
+def so3_exp(phi: Float[ArrayLike, "... 3"]) -> Float[Array, "... 3 3"]:
     """Rodrigues' formula, ``R = I + A S + B S^2``. ``[..., 3] -> [..., 3, 3]``."""
     phi = _check_last(phi, 3, "so3_exp", "a rotation vector")
     t2 = _sq(phi)[..., None, None]
@@ -214,7 +214,7 @@ def so3_exp(phi: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:
     return eye + _coef_a(t2) * S + _coef_b(t2) * (S @ S)
 
 
-def so3_expm1(phi: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:
+def so3_expm1(phi: Float[ArrayLike, "... 3"]) -> Float[Array, "... 3 3"]:
     """``exp(S(phi)) - I = A S + B S^2``, without rounding the identity into a small increment
     (``R exp(phi)`` is formed as ``R + R so3_expm1(phi)`` for small ``phi`` in float32)."""
     phi = _check_last(phi, 3, "so3_expm1", "a rotation vector")
@@ -223,7 +223,7 @@ def so3_expm1(phi: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:
     return _coef_a(t2) * S + _coef_b(t2) * (S @ S)
 
 
-def so3_log(R: Float[Array, "... 3 3"]) -> Float[Array, "... 3"]:
+def so3_log(R: Float[ArrayLike, "... 3 3"]) -> Float[Array, "... 3"]:
     """Rotation vector of ``R`` with ``|phi| in [0, pi]``. ``[..., 3, 3] -> [..., 3]``.
 
     Three regimes: a series in ``sin^2 theta`` near 0, ``theta / (2 sin theta) vee(R - R^T)``
@@ -270,7 +270,7 @@ def so3_log(R: Float[Array, "... 3 3"]) -> Float[Array, "... 3"]:
     return jnp.where(near_pi[..., None], phi_pi, phi_regular)
 
 
-def so3_left_jacobian(phi: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:
+def so3_left_jacobian(phi: Float[ArrayLike, "... 3"]) -> Float[Array, "... 3 3"]:
     """``J_l = I + B S + C S^2`` (equations.md, "SE(3) Jacobians"). ``[..., 3] -> [..., 3, 3]``."""
     phi = _check_last(phi, 3, "so3_left_jacobian", "a rotation vector")
     t2 = _sq(phi)[..., None, None]
@@ -278,7 +278,7 @@ def so3_left_jacobian(phi: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:
     return jnp.eye(3, dtype=phi.dtype) + _coef_b(t2) * S + _coef_c(t2) * (S @ S)
 
 
-def so3_left_jacobian_inv(phi: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:
+def so3_left_jacobian_inv(phi: Float[ArrayLike, "... 3"]) -> Float[Array, "... 3 3"]:
     """``J_l^-1 = I - S/2 + c S^2``, ``c = 1/t^2 - (1+cos t)/(2 t sin t)``. Singular at 2 pi."""
     phi = _check_last(phi, 3, "so3_left_jacobian_inv", "a rotation vector")
     t2 = _sq(phi)[..., None, None]
@@ -286,12 +286,12 @@ def so3_left_jacobian_inv(phi: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]
     return jnp.eye(3, dtype=phi.dtype) - 0.5 * S + _coef_d(t2) * (S @ S)
 
 
-def so3_right_jacobian(phi: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:
+def so3_right_jacobian(phi: Float[ArrayLike, "... 3"]) -> Float[Array, "... 3 3"]:
     """``J_r(phi) = J_l(-phi)``. ``[..., 3] -> [..., 3, 3]``."""
     return so3_left_jacobian(-_check_last(phi, 3, "so3_right_jacobian", "a rotation vector"))
 
 
-def so3_right_jacobian_inv(phi: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:
+def so3_right_jacobian_inv(phi: Float[ArrayLike, "... 3"]) -> Float[Array, "... 3 3"]:
     """``J_r^-1(phi) = J_l^-1(-phi)``; ``d phi/dt = J_r^-1(phi) omega`` for body rate omega."""
     return so3_left_jacobian_inv(
         -_check_last(phi, 3, "so3_right_jacobian_inv", "a rotation vector")
@@ -303,7 +303,7 @@ def so3_right_jacobian_inv(phi: Float[Array, "... 3"]) -> Float[Array, "... 3 3"
 
 
 def from_rotation_translation(
-    R: Float[Array, "... 3 3"], p: Float[Array, "... 3"]
+    R: Float[ArrayLike, "... 3 3"], p: Float[ArrayLike, "... 3"]
 ) -> Float[Array, "... 4 4"]:
     """Assemble ``[[R, p], [0, 1]]`` from ``R [..., 3, 3]`` and ``p [..., 3]``."""
     R = _check_square(R, 3, "from_rotation_translation", "a rotation matrix")
@@ -315,17 +315,17 @@ def from_rotation_translation(
     return jnp.concatenate([top, bottom], axis=-2)
 
 
-def rotation(T: Float[Array, "... 4 4"]) -> Float[Array, "... 3 3"]:
+def rotation(T: Float[ArrayLike, "... 4 4"]) -> Float[Array, "... 3 3"]:
     """Rotation block of ``T``. ``[..., 4, 4] -> [..., 3, 3]``."""
     return _check_square(T, 4, "rotation", "an SE(3) matrix")[..., :3, :3]
 
 
-def translation(T: Float[Array, "... 4 4"]) -> Float[Array, "... 3"]:
+def translation(T: Float[ArrayLike, "... 4 4"]) -> Float[Array, "... 3"]:
     """Translation of ``T``. ``[..., 4, 4] -> [..., 3]``."""
     return _check_square(T, 4, "translation", "an SE(3) matrix")[..., :3, 3]
 
 
-def hat(xi: Float[Array, "... 6"]) -> Float[Array, "... 4 4"]:
+def hat(xi: Float[ArrayLike, "... 6"]) -> Float[Array, "... 4 4"]:
     """``hat([w; v]) = [[S(w), v], [0, 0]]`` in se(3). ``[..., 6] -> [..., 4, 4]``."""
     xi = _check_last(xi, 6, "hat", "a twist [omega; v]")
     top = jnp.concatenate([so3_hat(xi[..., :3]), xi[..., 3:, None]], axis=-1)
@@ -333,13 +333,13 @@ def hat(xi: Float[Array, "... 6"]) -> Float[Array, "... 4 4"]:
     return jnp.concatenate([top, bottom], axis=-2)
 
 
-def vee(X: Float[Array, "... 4 4"]) -> Float[Array, "... 6"]:
+def vee(X: Float[ArrayLike, "... 4 4"]) -> Float[Array, "... 6"]:
     """Inverse of ``hat``. ``[..., 4, 4] -> [..., 6]``."""
     X = _check_square(X, 4, "vee", "an se(3) matrix")
     return jnp.concatenate([so3_vee(X[..., :3, :3]), X[..., :3, 3]], axis=-1)
 
 
-def exp(xi: Float[Array, "... 6"]) -> Float[Array, "... 4 4"]:
+def exp(xi: Float[ArrayLike, "... 6"]) -> Float[Array, "... 4 4"]:
     """``exp(hat(xi)) = [[exp(S(w)), J_l(w) v], [0, 1]]``. ``[..., 6] -> [..., 4, 4]``."""
     xi = _check_last(xi, 6, "exp", "a twist [omega; v]")
     w, v = xi[..., :3], xi[..., 3:]
@@ -348,7 +348,7 @@ def exp(xi: Float[Array, "... 6"]) -> Float[Array, "... 4 4"]:
     return from_rotation_translation(R, p)
 
 
-def log(T: Float[Array, "... 4 4"]) -> Float[Array, "... 6"]:
+def log(T: Float[ArrayLike, "... 4 4"]) -> Float[Array, "... 6"]:
     """Inverse of ``exp``: ``[phi; J_l^-1(phi) p]``, ``|phi| <= pi``. ``[..., 4, 4] -> [.., 6]``."""
     T = _check_square(T, 4, "log", "an SE(3) matrix")
     phi = so3_log(T[..., :3, :3])
@@ -356,14 +356,16 @@ def log(T: Float[Array, "... 4 4"]) -> Float[Array, "... 6"]:
     return jnp.concatenate([phi, rho], axis=-1)
 
 
-def inverse(T: Float[Array, "... 4 4"]) -> Float[Array, "... 4 4"]:
+def inverse(T: Float[ArrayLike, "... 4 4"]) -> Float[Array, "... 4 4"]:
     """``T^-1 = [[R^T, -R^T p], [0, 1]]``. ``[..., 4, 4] -> [..., 4, 4]``."""
     T = _check_square(T, 4, "inverse", "an SE(3) matrix")
     Rt = jnp.swapaxes(T[..., :3, :3], -1, -2)
     return from_rotation_translation(Rt, -jnp.einsum("...ij,...j->...i", Rt, T[..., :3, 3]))
 
 
-def compose(T1: Float[Array, "... 4 4"], T2: Float[Array, "... 4 4"]) -> Float[Array, "... 4 4"]:
+def compose(
+    T1: Float[ArrayLike, "... 4 4"], T2: Float[ArrayLike, "... 4 4"]
+) -> Float[Array, "... 4 4"]:
     """Group product ``T1 T2``. ``[..., 4, 4] x [..., 4, 4] -> [..., 4, 4]``."""
     T1 = _check_square(T1, 4, "compose", "an SE(3) matrix")
     T2 = _check_square(T2, 4, "compose", "an SE(3) matrix")
@@ -376,7 +378,7 @@ def _blocks(A, B, C, D):
     )
 
 
-def Ad(T: Float[Array, "... 4 4"]) -> Float[Array, "... 6 6"]:
+def Ad(T: Float[ArrayLike, "... 4 4"]) -> Float[Array, "... 6 6"]:
     """Adjoint ``Ad_T = [[R, 0], [S(p) R, R]]``, ``hat(Ad_T xi) = T hat(xi) T^-1``.
 
     ``[..., 4, 4] -> [..., 6, 6]``.
@@ -386,14 +388,14 @@ def Ad(T: Float[Array, "... 4 4"]) -> Float[Array, "... 6 6"]:
     return _blocks(R, jnp.zeros_like(R), so3_hat(p) @ R, R)
 
 
-def Ad_inv(T: Float[Array, "... 4 4"]) -> Float[Array, "... 6 6"]:
+def Ad_inv(T: Float[ArrayLike, "... 4 4"]) -> Float[Array, "... 6 6"]:
     """``Ad_{T^-1} = [[R^T, 0], [-R^T S(p), R^T]]`` without forming ``T^-1``. ``-> [..., 6, 6]``."""
     T = _check_square(T, 4, "Ad_inv", "an SE(3) matrix")
     Rt = jnp.swapaxes(T[..., :3, :3], -1, -2)
     return _blocks(Rt, jnp.zeros_like(Rt), -Rt @ so3_hat(T[..., :3, 3]), Rt)
 
 
-def ad(xi: Float[Array, "... 6"]) -> Float[Array, "... 6 6"]:
+def ad(xi: Float[ArrayLike, "... 6"]) -> Float[Array, "... 6 6"]:
     """``ad_xi = [[S(w), 0], [S(v), S(w)]]``, ``ad_xi eta = vee([hat xi, hat eta])``.
 
     ``[..., 6] -> [..., 6, 6]``.
@@ -403,7 +405,7 @@ def ad(xi: Float[Array, "... 6"]) -> Float[Array, "... 6 6"]:
     return _blocks(Sw, jnp.zeros_like(Sw), Sv, Sw)
 
 
-def coad(xi: Float[Array, "... 6"]) -> Float[Array, "... 6 6"]:
+def coad(xi: Float[ArrayLike, "... 6"]) -> Float[Array, "... 6 6"]:
     """Coadjoint of Eq. 6/10, ``ad_xi^T`` (not ``-ad^T``; equations.md, "Conventions").
 
     ``coad(xi) I xi = [(J w) x w; m v x w]`` for ``I = blockdiag(J, m I3)``. ``-> [..., 6, 6]``.
@@ -426,26 +428,26 @@ def _se3_q(xi):
     )
 
 
-def left_jacobian(xi: Float[Array, "... 6"]) -> Float[Array, "... 6 6"]:
+def left_jacobian(xi: Float[ArrayLike, "... 6"]) -> Float[Array, "... 6 6"]:
     """SE(3) left Jacobian ``[[J_l, 0], [Q, J_l]]``, rotation first. ``[..., 6] -> [..., 6, 6]``."""
     xi = _check_last(xi, 6, "left_jacobian", "a twist [omega; v]")
     J = so3_left_jacobian(xi[..., :3])
     return _blocks(J, jnp.zeros_like(J), _se3_q(xi), J)
 
 
-def left_jacobian_inv(xi: Float[Array, "... 6"]) -> Float[Array, "... 6 6"]:
+def left_jacobian_inv(xi: Float[ArrayLike, "... 6"]) -> Float[Array, "... 6 6"]:
     """``[[J_l^-1, 0], [-J_l^-1 Q J_l^-1, J_l^-1]]``. ``[..., 6] -> [..., 6, 6]``."""
     xi = _check_last(xi, 6, "left_jacobian_inv", "a twist [omega; v]")
     Ji = so3_left_jacobian_inv(xi[..., :3])
     return _blocks(Ji, jnp.zeros_like(Ji), -Ji @ _se3_q(xi) @ Ji, Ji)
 
 
-def right_jacobian(xi: Float[Array, "... 6"]) -> Float[Array, "... 6 6"]:
+def right_jacobian(xi: Float[ArrayLike, "... 6"]) -> Float[Array, "... 6 6"]:
     """``J_r(xi) = J_l(-xi)``; ``J_l(xi) = Ad_{exp xi} J_r(xi)``. ``[..., 6] -> [..., 6, 6]``."""
     return left_jacobian(-_check_last(xi, 6, "right_jacobian", "a twist [omega; v]"))
 
 
-def right_jacobian_inv(xi: Float[Array, "... 6"]) -> Float[Array, "... 6 6"]:
+def right_jacobian_inv(xi: Float[ArrayLike, "... 6"]) -> Float[Array, "... 6 6"]:
     """``G(rho) = J_r^-1(rho)`` of ``d rho/dt = G(rho) sigma`` (equations.md C6)."""
     return left_jacobian_inv(-_check_last(xi, 6, "right_jacobian_inv", "a twist [omega; v]"))
 
@@ -454,14 +456,16 @@ def right_jacobian_inv(xi: Float[Array, "... 6"]) -> Float[Array, "... 6 6"]:
 # Matrix-free products (cross products only): what the integrator and controller need.
 
 
-def ad_apply(xi: Float[Array, "... 6"], eta: Float[Array, "... 6"]) -> Float[Array, "... 6"]:
+def ad_apply(
+    xi: Float[ArrayLike, "... 6"], eta: Float[ArrayLike, "... 6"]
+) -> Float[Array, "... 6"]:
     """``ad_xi eta = [w x a; v x a + w x b]``, ``xi = [w; v]``, ``eta = [a; b]``. ``[..., 6]``."""
     w, v, a, b = xi[..., :3], xi[..., 3:], eta[..., :3], eta[..., 3:]
     return jnp.concatenate([jnp.cross(w, a), jnp.cross(v, a) + jnp.cross(w, b)], axis=-1)
 
 
 def right_jacobian_inv_apply(
-    xi: Float[Array, "... 6"], eta: Float[Array, "... 6"]
+    xi: Float[ArrayLike, "... 6"], eta: Float[ArrayLike, "... 6"]
 ) -> Float[Array, "... 6"]:
     """``J_r^-1(xi) eta`` without forming the 6x6 matrix (exact, any ``|w| < 2 pi``). ``[..., 6]``.
 
@@ -513,7 +517,7 @@ def _dexpinv_series(ad_x, y, order: int):
 
 
 def right_jacobian_inv_series(
-    xi: Float[Array, "... 6"], eta: Float[Array, "... 6"], order: int
+    xi: Float[ArrayLike, "... 6"], eta: Float[ArrayLike, "... 6"], order: int
 ) -> Float[Array, "... 6"]:
     """``J_r^-1(xi) eta`` truncated after ``ad_xi^(order-1)``: error ``O(|xi|^order |eta|)``.
 
@@ -526,7 +530,7 @@ def right_jacobian_inv_series(
 
 
 def so3_right_jacobian_inv_series(
-    phi: Float[Array, "... 3"], w: Float[Array, "... 3"], order: int
+    phi: Float[ArrayLike, "... 3"], w: Float[ArrayLike, "... 3"], order: int
 ) -> Float[Array, "... 3"]:
     """SO(3) ``right_jacobian_inv_series``: ``J_r^-1(phi) w``, error ``O(|phi|^order)``."""
     return _dexpinv_series(lambda u: jnp.cross(phi, u), w, order)

@@ -34,7 +34,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Float, Real
+from jaxtyping import Array, ArrayLike, Bool, Float, Real
 
 from rvdjax.core.numerics import safe_norm
 
@@ -213,7 +213,7 @@ def reach_time(
 
 
 def docking_time(
-    t: Float[ArrayLike, " N"], ok: Real[ArrayLike, " N"], dwell: Real[ArrayLike, ""]
+    t: Float[ArrayLike, " N"], ok: Bool[ArrayLike, " N"], dwell: Real[ArrayLike, ""]
 ) -> Float[Array, ""]:
     """First ``t_k`` from which ``ok`` holds at every record within ``dwell`` seconds,
     ``t_k ... t_k + dwell`` (all of them inside the horizon); ``inf`` if none (s)."""

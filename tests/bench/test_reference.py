@@ -53,9 +53,9 @@ def _perturbed_states(sim, n, seed=0):
         sigmas.append(np.asarray(x0.rel.sigma) + rng.normal(0, [0.02] * 3 + [0.5] * 3))
     stack = lambda a: jnp.asarray(np.stack(a))
     target = jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *a.shape)), x0.target)
-    return dynamics.PlantState(
-        target, dynamics.RelativeState(stack(Rs), stack(ps), stack(sigmas))
-    ), rng.normal(0, 1.0, (n, 6)) * np.array([0.3, 0.3, 0.3, 5.0, 5.0, 5.0])
+    rel = jax.vmap(dynamics.RelativeState)(stack(Rs), stack(ps), stack(sigmas))  # batched
+    u = rng.normal(0, 1.0, (n, 6)) * np.array([0.3, 0.3, 0.3, 5.0, 5.0, 5.0])
+    return dynamics.PlantState(target, rel), u
 
 
 def _sigma_dot_from_absolute(y, ydot):

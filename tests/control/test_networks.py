@@ -79,12 +79,13 @@ def test_momentum_update_by_hand():
     hand = [-1.0, 0.5 + 0.3 * -1.0]  # t = 1, 2 (dk(0) = dk(-1) = 0)
     hand.append(-2.0 + 0.3 * hand[1] + 0.3 * 0.7 * hand[0])  # = -2.15
     hand.append(0.0 + 0.3 * hand[2] + 0.3 * 0.7 * hand[1])
-    m1 = m2 = jnp.zeros(())
+    m1 = m2 = jnp.zeros(12)  # the 12 gains, elementwise: all alike here
     got = []
     for gi in g:
-        m = nn.momentum_update(jnp.asarray(gi), m1, m2, 0.5, 0.3)
+        m = nn.momentum_update(jnp.full(12, gi), m1, m2, 0.5, 0.3)
         m1, m2 = m, m1
-        got.append(float(m))
+        assert np.all(np.asarray(m) == m[0])
+        got.append(float(m[0]))
     np.testing.assert_allclose(got, hand, rtol=1e-15)
     assert abs(hand[2] - (-2.15)) < 1e-12
 

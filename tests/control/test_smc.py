@@ -248,7 +248,8 @@ def _rel_states(n, seed):
         Rs.append(h[:3, :3])
         ps.append(h[:3, 3])
         sigs.append(rng.normal(size=6) * np.array([0.05, 0.05, 0.05, 1.0, 1.0, 1.0]))
-    return RelativeState(*(jnp.asarray(np.stack(a)) for a in (Rs, ps, sigs)))
+    # batched, built under vmap (the runtime shape check of the fields sees one state)
+    return jax.vmap(RelativeState)(*(jnp.asarray(np.stack(a)) for a in (Rs, ps, sigs)))
 
 
 def _s_of(rel, D, gains):

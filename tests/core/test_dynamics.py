@@ -175,19 +175,24 @@ def _stack(cases, key):
 
 
 def jax_batch(cases, include_j2=True, gravity_gradient=True):
+    """Batched modules, each built under ``vmap`` from its per-case fields (so that the
+    runtime shape checks of the fields see one case)."""
     n = len(cases)
     full = lambda x: jnp.full((n,), x, jnp.float64)
-    params = dyn.PlantParams(
-        dyn.Gravity(
-            full(MU), full(J2), full(RE), include_j2=include_j2, gravity_gradient=gravity_gradient
-        ),
-        dyn.RigidBody(_stack(cases, "mt"), _stack(cases, "Jt")),
-        dyn.RigidBody(_stack(cases, "mc"), _stack(cases, "Jc")),
+    gravity = lambda mu, j2, re: dyn.Gravity(
+        mu, j2, re, include_j2=include_j2, gravity_gradient=gravity_gradient
     )
-    target = dyn.TargetState(
+    params = dyn.PlantParams(
+        jax.vmap(gravity)(full(MU), full(J2), full(RE)),
+        jax.vmap(dyn.RigidBody)(_stack(cases, "mt"), _stack(cases, "Jt")),
+        jax.vmap(dyn.RigidBody)(_stack(cases, "mc"), _stack(cases, "Jc")),
+    )
+    target = jax.vmap(dyn.TargetState)(
         _stack(cases, "r"), _stack(cases, "v"), _stack(cases, "Rt"), _stack(cases, "wt")
     )
-    rel = dyn.RelativeState(_stack(cases, "Rh"), _stack(cases, "p"), _stack(cases, "sigma"))
+    rel = jax.vmap(dyn.RelativeState)(
+        _stack(cases, "Rh"), _stack(cases, "p"), _stack(cases, "sigma")
+    )
     return params, target, rel
 
 
@@ -447,7 +452,7 @@ def test_error_twist_identities_and_port_error():
     xs[1, :3] = 0.0  # pure translation
     hs = np.stack([Dn @ sla.expm(np_hat6(x)) for x in xs])
     np.testing.assert_array_equal(hs[0], Dn)
-    rel = dyn.RelativeState(
+    rel = jax.vmap(dyn.RelativeState)(  # batched
         jnp.asarray(hs[:, :3, :3]), jnp.asarray(hs[:, :3, 3]), jnp.zeros((N_RANDOM, 6))
     )
     rho = np.asarray(error_twist_b(rel, D))

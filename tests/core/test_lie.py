@@ -393,7 +393,13 @@ def test_batch_axes_and_vmap_agree():
     ],
 )
 def test_wrong_shapes_raise(fn, arg, expected):
+    """The functions' own check (a ValueError naming the shape); under the suite's runtime
+    shape checking (jaxtyping + beartype on rvdjax.core) the annotation refuses it first."""
+    import inspect
+
     with pytest.raises(ValueError, match=expected):
+        inspect.unwrap(fn)(arg)
+    with pytest.raises((ValueError, TypeError)):
         fn(arg)
 
 

@@ -1,6 +1,7 @@
 """rvdjax.sim.devices: the CPU device request is validated, refused once JAX has started with
 another count (and otherwise a no-op), and the shardings split the batch axis over the mesh."""
 
+import inspect
 import os
 import subprocess
 import sys
@@ -20,9 +21,14 @@ def test_cpu_device_requests():
     devices.configure_cpu_devices(None)  # the default never fails
     with pytest.raises(devices.DeviceError, match=f"JAX already started with {have}"):
         devices.configure_cpu_devices(have + 1)
+    # the function's own check (of what a command line passes), past the runtime type check
+    # of its annotation (which refuses 1.5 first, as a TypeError)
+    unchecked = inspect.unwrap(devices.configure_cpu_devices)
     for bad in (0, -2, 1.5, True):
         with pytest.raises(devices.DeviceError, match="--cpu-devices"):
-            devices.configure_cpu_devices(bad)
+            unchecked(bad)
+    with pytest.raises((devices.DeviceError, TypeError)):
+        devices.configure_cpu_devices(1.5)
 
 
 _SPLIT = """

@@ -1,6 +1,7 @@
 """Tests of rvdjax.sim.report (runaway detection, criteria under the noise floor) and
 rvdjax.sim.resources (the memory estimate and the refusal), on hand-made arrays."""
 
+import inspect
 import types
 
 import numpy as np
@@ -22,21 +23,26 @@ def _traj(n=50, dt=0.1):
     )  # fmt: skip
 
 
+# runaway reads a Trajectory's fields only: the hand-made namespaces stand in for one, past
+# the runtime type check of its annotation (the suite checks rvdjax.sim's annotations)
+_runaway = inspect.unwrap(report.runaway)
+
+
 def test_runaway_names_the_first_time_and_quantity():
-    assert report.runaway(_traj(), 1e4) is None
+    assert _runaway(_traj(), 1e4) is None
     tr = _traj()
     tr.rel_position[20:] = 2e4  # beyond the bound from t = 2.0 s
     tr.force[30, 1] = np.nan  # later: the earlier event is reported
-    r = report.runaway(tr, 1e4)
+    r = _runaway(tr, 1e4)
     assert r["t"] == pytest.approx(2.0) and "exceeds 10000 m" in r["what"]
     assert r["value"] == pytest.approx(np.sqrt(3) * 2e4)
     tr = _traj()
     tr.sigma[7, 4] = np.inf
-    r = report.runaway(tr, 1e4)
+    r = _runaway(tr, 1e4)
     assert r["t"] == pytest.approx(0.7) and r["what"] == "sigma is not finite"
     tr = _traj()
     tr.final_rho[2] = np.nan  # only the final state: one period after the last record
-    assert report.runaway(tr, 1e4) == {"t": pytest.approx(5.0), "what": "final state"}
+    assert _runaway(tr, 1e4) == {"t": pytest.approx(5.0), "what": "final state"}
 
 
 def test_criteria_below_the_noise_floor_are_named():

@@ -28,7 +28,8 @@ def test_dataset_reconstruction_and_offline_training_lowers_heldout_loss():
     for name in ("rho", "rho_true", "sigma", "s", "accel", "ks1", "ks2"):
         np.testing.assert_array_equal(getattr(ds5, name), getattr(ds, name), err_msg=name)
     # the reconstructed measured rho gives back the controller's own s (twist noise off)
-    gains = smc.SMCGains(*(jnp.asarray(v) for v in (0.5, 0.5, 0.5, 1.5)), None, None)
+    ks = jnp.ones(6)  # not read by the surface
+    gains = smc.SMCGains(*(jnp.asarray(v) for v in (0.5, 0.5, 0.5, 1.5)), ks, ks)
     s = smc.sliding_surface(jnp.asarray(ds.rho), jnp.asarray(ds.sigma), gains)
     np.testing.assert_allclose(s, ds.s, atol=1e-9)
     # the measurement is noisy (pose noise on), the truth is not the measurement
