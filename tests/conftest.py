@@ -22,7 +22,8 @@ Measured on a paper-scenario value-and-grad of 2 rollouts: 16.0 s -> 7.5 s compi
 code generation (XLA's default, up to 32 parts) cost 10 % of a compile in ``llvm::SplitModule``
 and gains nothing when both cores run a test worker: 8.0 -> 6.5 s (medians of 3, a paper
 value-and-grad of 8 s with Heun steps). ``RVDJAX_TEST_XLA_DEFAULTS=1`` runs the suite with
-XLA's default code generation instead. Benchmarks never use these flags.
+XLA's default code generation instead; ``tests/test_xla_defaults.py`` runs a smoke set (closed
+loop, Monte Carlo, gradient) that way in every run. Benchmarks never use these flags.
 
 Tracing and lowering (about 40 % of the in-process compile time of a cold run) allocate
 millions of short-lived Python objects, and the cyclic garbage collector's default
@@ -97,6 +98,7 @@ SLOW_FILES = (
     "core/test_integrate.py",
     "studies/test_flight.py",
     "bench/test_bench.py",
+    "test_xla_defaults.py",
 )
 _missing = [f for f in SLOW_FILES if not (Path(__file__).resolve().parent / f).is_file()]
 assert not _missing, f"tests/conftest.py SLOW_FILES names missing files: {_missing}"
