@@ -22,7 +22,8 @@ Measured on a paper-scenario value-and-grad of 2 rollouts: 16.0 s -> 7.5 s compi
 code generation (XLA's default, up to 32 parts) cost 10 % of a compile in ``llvm::SplitModule``
 and gains nothing when both cores run a test worker: 8.0 -> 6.5 s (medians of 3, a paper
 value-and-grad of 8 s with Heun steps). ``RVDJAX_TEST_XLA_DEFAULTS=1`` runs the suite with
-XLA's default code generation instead. Benchmarks never use these flags.
+XLA's default code generation instead; ``tests/test_xla_defaults.py`` runs a smoke set (closed
+loop, Monte Carlo, gradient) that way in every run. Benchmarks never use these flags.
 
 Tracing and lowering (about 40 % of the in-process compile time of a cold run) allocate
 millions of short-lived Python objects, and the cyclic garbage collector's default
@@ -62,7 +63,17 @@ jax.config.update("jax_enable_x64", True)
 # The persistent cache serves the subprocesses only (module doc).
 jax.config.update("jax_enable_compilation_cache", False)
 
+from hypothesis import settings  # noqa: E402
+
 import rvdjax  # noqa: E402,F401
+
+# Hypothesis: in CI (``CI=true``, as ``.ci/run`` is run) the examples are derandomised (a
+# fixed seed per test, no example database), so a run draws the same examples as the last
+# one and a failure reproduces; ``--hypothesis-profile=ci`` gives the same draws locally, and
+# ``--hypothesis-seed=N`` fixes a seed of one's own (README, "Quick start").
+settings.register_profile("ci", derandomize=True, database=None, print_blob=True)
+if os.environ.get("CI", "").lower() in ("true", "1"):
+    settings.load_profile("ci")
 
 # Python's cyclic garbage collector (module doc): what is imported by now lives for the whole
 # run, so it is moved out of the collected generations, and the youngest generation is
@@ -87,6 +98,7 @@ SLOW_FILES = (
     "core/test_integrate.py",
     "studies/test_flight.py",
     "bench/test_bench.py",
+    "test_xla_defaults.py",
 )
 _missing = [f for f in SLOW_FILES if not (Path(__file__).resolve().parent / f).is_file()]
 assert not _missing, f"tests/conftest.py SLOW_FILES names missing files: {_missing}"

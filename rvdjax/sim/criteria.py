@@ -26,7 +26,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from rvdjax.core.dynamics import RelativeState
 from rvdjax.sim.closed_loop import Simulation, Trajectory
@@ -89,7 +89,7 @@ def sampling_floor(dt, ks1, l1) -> Float[Array, "6"]:
     return (dt * jnp.asarray(ks1) / 2.0) ** (1.0 / (1.0 - l1))
 
 
-def reach_band(s_band: Float[Array, "6"], sampling: Float[Array, "6"]) -> Float[Array, "6"]:
+def reach_band(s_band: Float[ArrayLike, "6"], sampling: Float[ArrayLike, "6"]) -> Float[Array, "6"]:
     """The band derived from the noise floor (module doc): per component, the larger of the
     floor's ``s_band`` (:func:`noise_floor`) and the sampling floor (:func:`sampling_floor`)."""
     return jnp.maximum(s_band, sampling)

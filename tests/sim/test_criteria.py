@@ -50,9 +50,14 @@ def test_on_surface_starts_docked_and_stays_there_without_noise(runs):
     assert np.max(surf.attitude_error) < dt**2
     # the main run of the pair is the scenario's own rollout (not moved to the surface)
     assert np.linalg.norm(main.rel_position[0]) > 1.0
-    np.testing.assert_allclose(
-        ev.band, np.maximum(np.max(np.abs(surf.s_true), axis=0), _sampling_floor(scn))
-    )
+    # the sampled reaching law's floor, (dt ks1_i / 2)^(1 / (1 - l1)) (module doc of
+    # rvdjax.sim.criteria; the 2-cycle below), written out
+    c = scn.controller
+    sampling = (dt * np.asarray(c.ks1) / 2.0) ** (1.0 / (1.0 - c.l1))
+    band = np.asarray(ev.band)
+    np.testing.assert_allclose(band, np.maximum(np.max(np.abs(surf.s_true), axis=0), sampling),
+                               rtol=1e-14)  # fmt: skip
+    assert np.all(band == np.max(np.abs(surf.s_true), axis=0))  # above the sampling floor
     assert "noise floor" in ev.band_source
 
 
@@ -66,8 +71,9 @@ def test_noise_floor_is_where_a_converged_run_sits(runs):
     half = main.t >= 0.8 * HORIZON  # settled by about 5.5 s
     pos = np.linalg.norm(main.rel_position[half], axis=1)
     att = main.attitude_error[half]
-    assert 0.5 < np.sqrt(np.mean(pos**2)) / floor["position_rms"] < 2.0
-    assert 0.5 < np.sqrt(np.mean(att**2)) / floor["attitude_rms"] < 2.0
+    # within 30 % (measured: 0.80 and 0.88, key 0; the last 2 s are ~200 correlated samples)
+    assert 0.7 < np.sqrt(np.mean(pos**2)) / floor["position_rms"] < 1.3
+    assert 0.7 < np.sqrt(np.mean(att**2)) / floor["attitude_rms"] < 1.3
     # the band is the surface run's max |s_true_i| (above the sampling floor here)
     band = ev.band
     np.testing.assert_allclose(band, np.max(np.abs(surf.s_true), axis=0), rtol=1e-12)
@@ -113,3 +119,9 @@ def test_explicit_reach_band_and_unresolved_band():
     assert unresolved.band is None and unresolved.band_source == ""
     with pytest.raises(ValueError, match="noise floor"):
         evaluate(unresolved, jax.random.key(0), surface=False)
+    # a floor below the sampled law's: the band is (dt ks1_i / 2)^(1 / (1 - l1)), by hand
+    sampling = criteria.sampling_floor(0.02, np.array([1.0, 1, 1, 2, 2, 2]), 0.5)
+    band = criteria.reach_band(np.full(6, 1e-9), sampling)
+    np.testing.assert_allclose(band, [0.01**2] * 3 + [0.02**2] * 3, rtol=1e-14)
+    band = criteria.reach_band(np.full(6, 0.5), sampling)  # the noise floor's
+    np.testing.assert_array_equal(band, np.full(6, 0.5))
