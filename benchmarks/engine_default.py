@@ -108,7 +108,7 @@ def main(argv=None) -> int:
         ("compile (s)", "compile_s", ".1f"),
         ("command wall (s)", "command_wall_s", ".1f"),
     ]
-    md += common.table(rows, cols) + f"\n\ndefault / vmap: {ratio:.2f}x\n"
+    md += "\n" + common.table(rows, cols) + f"\n\ndefault / vmap: {ratio:.2f}x\n"
     return common.report(args.out, "engine_default", data, md)
 
 

@@ -110,19 +110,34 @@ def _claims():
     acc = res("acceptance")
     return {
         # docs/performance.md, "Measured": forward.json, gradient.json (2026-12-14)
-        "perf 1 device": (PERF, f"| 1 device, batch 4096 | {f32(4096, 1):.0f} rollouts/s | "
-                                f"{f64(4096, 1):.0f} rollouts/s |"),
-        "perf 2 devices": (PERF, f"| 2 devices, batch 4096 | {f32(4096, 2):.0f} rollouts/s | "
-                                 f"{f64(4096, 2):.0f} rollouts/s |"),
-        "perf 16384": (PERF, f"| 2 devices, batch 16384 | {f32(16384, 2):.0f} rollouts/s | "
-                             f"{f64(16384, 2):.0f} rollouts/s |"),
+        "perf 1 device": (
+            PERF,
+            f"| 1 device, batch 4096 | {f32(4096, 1):.0f} rollouts/s | "
+            f"{f64(4096, 1):.0f} rollouts/s |",
+        ),
+        "perf 2 devices": (
+            PERF,
+            f"| 2 devices, batch 4096 | {f32(4096, 2):.0f} rollouts/s | "
+            f"{f64(4096, 2):.0f} rollouts/s |",
+        ),
+        "perf 16384": (
+            PERF,
+            f"| 2 devices, batch 16384 | {f32(16384, 2):.0f} rollouts/s | "
+            f"{f64(16384, 2):.0f} rollouts/s |",
+        ),
         "perf solve_ivp": (PERF, f"loop, same model (float64) | {sp:.2f} rollouts/s |"),
         "perf numpy": (PERF, f"batch 1024 (float64) | {np1024['rollouts_per_s']:.0f} rollouts/s |"),
         "perf compile": (PERF, f"| compile of the closed loop | {span(comp, '.1f')} s |"),
-        "perf grad ck": (PERF, f"`checkpoint = True` | {ck['grad_over_forward']:.1f}x, "
-                               f"{ck['gradient']['peak_bytes'] / 2**20:.0f} MiB |"),
-        "perf grad no ck": (PERF, f"`checkpoint = False` | {nock['grad_over_forward']:.1f}x, "
-                                  f"{nock['gradient']['peak_bytes'] / 2**30:.1f} GiB |"),
+        "perf grad ck": (
+            PERF,
+            f"`checkpoint = True` | {ck['grad_over_forward']:.1f}x, "
+            f"{ck['gradient']['peak_bytes'] / 2**20:.0f} MiB |",
+        ),
+        "perf grad no ck": (
+            PERF,
+            f"`checkpoint = False` | {nock['grad_over_forward']:.1f}x, "
+            f"{nock['gradient']['peak_bytes'] / 2**30:.1f} GiB |",
+        ),
         "perf batch 64": (PERF, f"(batch 64: {f32(64, 1):.0f} rollouts/s on one device)"),
         # docs/performance.md, "Both workloads": quick.json (2026-12-18)
         "perf quick paper": (PERF, _quick_rows()[0]),
@@ -135,48 +150,86 @@ def _claims():
             if not (n == "acceptance" and i == 3)
         },
         "perf quick grad": (
-            PERF, f"`results/quick.json`) | <= 4x | {q['grad_over_forward']:.2f}x |"
+            PERF,
+            f"`results/quick.json`) | <= 4x | {q['grad_over_forward']:.2f}x |",
         ),
         # float32 gradient precision: gradient_precision.json, gradient_precision_realistic.json
         # (the formats of the scripts' own tables)
         "perf precision 1": (PERF, "| paper, batch 128 | 1 s | " + prec(gp(1.0, "vmap"))),
         "perf precision 3": (PERF, "| | 3 s | " + prec(gp(3.0, "vmap"))),
-        "perf precision 10": (PERF, f"| | 10 s | {p10v['objective_rel_error']:.1e} | "
-                                    f"{p10b['gradient_rel_error']:.3g} (`batch_last`), "
-                                    f"{p10v['gradient_rel_error']:.3g} (`vmap`) | "
-                                    f"{p10b['cosine']:.5f}, {p10v['cosine']:.5f} | "
-                                    f"{p10b['median_gain_rel_error']:.2g}, "
-                                    f"{p10v['median_gain_rel_error']:.2g} |"),
+        "perf precision 10": (
+            PERF,
+            f"| | 10 s | {p10v['objective_rel_error']:.1e} | "
+            f"{p10b['gradient_rel_error']:.3g} (`batch_last`), "
+            f"{p10v['gradient_rel_error']:.3g} (`vmap`) | "
+            f"{p10b['cosine']:.5f}, {p10v['cosine']:.5f} | "
+            f"{p10b['median_gain_rel_error']:.2g}, "
+            f"{p10v['median_gain_rel_error']:.2g} |",
+        ),
         "perf precision realistic": (
-            PERF, f"| flight-like, batch {res('gradient_precision_realistic')['batch']} | "
-                  f"100 s | " + prec(real)
+            PERF,
+            f"| flight-like, batch {res('gradient_precision_realistic')['batch']} | "
+            f"100 s | " + prec(real),
+        ),
+        # docs/performance.md, "The default engine": engine_default.json
+        **{
+            f"perf engine {r['engine']}": (
+                PERF,
+                f"| {r['engine']} | {r['rollouts_per_s']:.0f} | {r['compile_s']:.1f} | "
+                f"{r['command_wall_s']:.1f} |",
+            )
+            for r in res("engine_default")["rows"]
+        },
+        "perf engine ratio": (
+            PERF,
+            f"{res('engine_default')['default_over_vmap']:.2f}x the rollouts/s of",
         ),
         # benchmarks/README.md, "Results"
-        "bench headline": (BENCH, f"{f32(4096, 2):.0f} rollouts/s, "
-                                  f"{fwd('float32', 2, 4096)['x_scipy']:.0f}x the solve_ivp loop, "
-                                  f"{fwd('float32', 2, 4096)['x_numpy']:.1f}x NumPy RK4"),
-        "bench headline grad": (
-            BENCH, f"gradient {ck['grad_over_forward']:.1f}x the forward pass with "
-                   f"`Simulation.checkpoint` (batch 1024, "
-                   f"{ck['gradient']['peak_bytes'] / 2**20:.0f} MiB against "
-                   f"{nock['gradient']['peak_bytes'] / 2**30:.1f} GiB without)"
+        "bench headline": (
+            BENCH,
+            f"{f32(4096, 2):.0f} rollouts/s, "
+            f"{fwd('float32', 2, 4096)['x_scipy']:.0f}x the solve_ivp loop, "
+            f"{fwd('float32', 2, 4096)['x_numpy']:.1f}x NumPy RK4",
         ),
-        "bench quick": (BENCH, f"`rvdjax bench --quick --json` (`results/quick.json`, "
-                               f"{q['environment']['time'][:10]}): {q['rollouts_per_s']:.0f} "
-                               f"rollouts/s at batch {q['batch']}, {q['speedup']:.0f}x solve_ivp, "
-                               f"gradient {q['grad_over_forward']:.2f}x forward at batch "
-                               f"{q['grad_batch']}, in {q['wall_time_s']:.0f} s"),
-        "bench quick realistic": (BENCH, f"batch {q['realistic']['batch']} of 900 s at 10 Hz: "
-                                         f"{q['realistic_rollouts_per_s']:.0f} rollouts/s"),
-        "bench acceptance": (BENCH, f"{acc['rollouts_per_s']:.0f} paper rollouts/s, "
-                                    f"{acc['realistic_rollouts_per_s']:.0f} flight-like, gradient "
-                                    f"{acc['grad_over_forward']:.2f}x its forward pass"),
+        "bench headline grad": (
+            BENCH,
+            f"gradient {ck['grad_over_forward']:.1f}x the forward pass with "
+            f"`Simulation.checkpoint` (batch 1024, "
+            f"{ck['gradient']['peak_bytes'] / 2**20:.0f} MiB against "
+            f"{nock['gradient']['peak_bytes'] / 2**30:.1f} GiB without)",
+        ),
+        "bench quick": (
+            BENCH,
+            f"`rvdjax bench --quick --json` (`results/quick.json`, "
+            f"{q['environment']['time'][:10]}): {q['rollouts_per_s']:.0f} "
+            f"rollouts/s at batch {q['batch']}, {q['speedup']:.0f}x solve_ivp, "
+            f"gradient {q['grad_over_forward']:.2f}x forward at batch "
+            f"{q['grad_batch']}, in {q['wall_time_s']:.0f} s",
+        ),
+        "bench quick realistic": (
+            BENCH,
+            f"batch {q['realistic']['batch']} of 900 s at 10 Hz: "
+            f"{q['realistic_rollouts_per_s']:.0f} rollouts/s",
+        ),
+        "bench acceptance": (
+            BENCH,
+            f"{acc['rollouts_per_s']:.0f} paper rollouts/s, "
+            f"{acc['realistic_rollouts_per_s']:.0f} flight-like, gradient "
+            f"{acc['grad_over_forward']:.2f}x its forward pass",
+        ),
         **{
-            f"bench {n}": (BENCH, f"{res(n)['rollouts_per_s']:.0f}, "
-                                  f"{res(n)['realistic_rollouts_per_s']:.0f}, "
-                                  f"{res(n)['grad_over_forward']:.2f}x")
-            for n in ("acceptance_xeon", "acceptance_xeon_2", "acceptance_xeon_3",
-                      "acceptance_xeon_4")
+            f"bench {n}": (
+                BENCH,
+                f"{res(n)['rollouts_per_s']:.0f}, "
+                f"{res(n)['realistic_rollouts_per_s']:.0f}, "
+                f"{res(n)['grad_over_forward']:.2f}x",
+            )
+            for n in (
+                "acceptance_xeon",
+                "acceptance_xeon_2",
+                "acceptance_xeon_3",
+                "acceptance_xeon_4",
+            )
         },
     }
 

@@ -21,8 +21,10 @@ import jax
 import jaxlib
 import numpy as np
 
-from rvdjax.bench.workload import forward_fn, gradient_fns, simulation
+from rvdjax.bench.workload import forward_fn, gradient_fns
+from rvdjax.config import Scenario
 from rvdjax.sim.devices import choose_engine, padded_size
+from rvdjax.sim.setup import Setup, as_setup
 
 __all__ = [
     "xla_memory",
@@ -149,7 +151,7 @@ def batch_keys(seed: int, n: int):
 
 
 def measure_forward(
-    scn,
+    scn: Scenario | Setup,
     batch: int,
     devices=None,
     repeats: int = 3,
@@ -157,7 +159,8 @@ def measure_forward(
     chunk: int | None = None,
     engine: str = "auto",
 ) -> dict:
-    """Forward throughput of ``batch`` rollouts of ``scn`` sharded over ``devices``.
+    """Forward throughput of ``batch`` rollouts of ``scn`` (a scenario or its setup) sharded
+    over ``devices``.
 
     A batch that does not divide among the devices is padded (the padding is computed and
     not counted). ``chunk``: see :func:`forward_fn` (only used when a device's share of the
@@ -167,7 +170,8 @@ def measure_forward(
     """
     devices = list(jax.devices() if devices is None else devices)
     engine = choose_engine(engine, padded_size(batch, len(devices)), devices)[0]
-    sim = simulation(scn)
+    s = as_setup(scn)
+    sim = s.sim
     if chunk is not None and math.ceil(batch / len(devices)) <= chunk:
         chunk = None  # one chunk per device: the plain vmap
     f, batch_sh, rep = forward_fn(devices, chunk, engine)
@@ -178,14 +182,14 @@ def measure_forward(
     out = r.pop("_out")
     finite = bool(np.all(np.isfinite(np.asarray(out["final_position_error"]))))
     return {
-        "dtype": scn.sim.dtype,
+        "dtype": str(s.dtype),
         "batch": batch,
         "padded_batch": padded,
         "devices": len(devices),
         "chunk": chunk,
         "engine": engine,
         "n_steps": sim.n_steps,
-        "horizon_s": sim.n_steps * float(scn.sim.dt),
+        "horizon_s": s.horizon,
         **r,
         "rollouts_per_s": batch / r["median_s"],
         "steps_per_s": batch * sim.n_steps / r["median_s"],
@@ -195,7 +199,7 @@ def measure_forward(
 
 
 def measure_gradient(
-    scn,
+    scn: Scenario | Setup,
     batch: int,
     devices=None,
     repeats: int = 3,
@@ -220,7 +224,8 @@ def measure_gradient(
 
     devices = list(jax.devices() if devices is None else devices)
     engine = choose_engine(engine, padded_size(batch, len(devices)), devices)[0]
-    sim = simulation(scn)
+    s = as_setup(scn)
+    sim = s.sim
     if checkpoint:
         sim = dataclasses.replace(sim, checkpoint=True)
     if chunk is not None and (len(devices) > 1 or batch <= chunk):
@@ -231,7 +236,7 @@ def measure_gradient(
     sim = jax.device_put(sim, rep)
     gains = sim.params.gains
     res = {
-        "dtype": scn.sim.dtype,
+        "dtype": str(s.dtype),
         "batch": batch,
         "padded_batch": padded,
         "devices": len(devices),

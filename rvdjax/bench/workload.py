@@ -28,7 +28,7 @@ from jax.sharding import PartitionSpec as P
 from rvdjax.config import Scenario, preset
 from rvdjax.sim import closed_loop
 from rvdjax.sim.devices import batch_shardings
-from rvdjax.sim.setup import setup
+from rvdjax.sim.setup import Setup, as_setup
 from rvdjax.soa import vectorize
 
 __all__ = [
@@ -48,9 +48,8 @@ __all__ = [
 EFFORT_WEIGHT = 0.1
 
 #: Forward batches larger than this per device run as ``lax.map`` over vmapped chunks of it
-#: (:func:`forward_fn`), which keeps the loop's working set in cache: on the 2-core test
-#: machine (2 devices, batch 4096, float32) chunks of 1024 ran at 810 rollouts/s against
-#: 700-750 for 512, 2048 or one vmap.
+#: (:func:`forward_fn`), which keeps the loop's working set in cache (the fastest chunk on a
+#: 2-core CPU, ``docs/performance.md``).
 DEFAULT_CHUNK = 1024
 
 #: ``rvdjax bench`` does not run a gradient whose XLA memory estimate exceeds this (bytes).
@@ -78,10 +77,10 @@ def workload(
     return preset(preset_name).with_overrides([*times, f'sim.dtype="{dtype}"', *overrides])
 
 
-def simulation(scn):
-    """The workload's simulation (``rvdjax.sim.setup.setup``; benchmarks only time, so
+def simulation(scn: Scenario | Setup):
+    """The workload's simulation (of ``rvdjax.sim.setup.as_setup``; benchmarks only time, so
     without the sampled-stability warning)."""
-    return setup(scn).sim
+    return as_setup(scn).sim
 
 
 # ------------------------------------------------------------------------- JAX functions

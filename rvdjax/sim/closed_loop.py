@@ -357,9 +357,9 @@ def simulate_batch(sim: Simulation, keys: Key[Array, " B"], in_axes=(None, 0)) -
     one ``[B]`` array per component (``rvdjax.soa.batch_last``), so the step is
     elementwise vector code across the batch instead of ``B`` small matrix products. Same
     values as ``jax.vmap`` (float64 to ~1e-15 relative), differentiable (``jax.grad``
-    through it keeps the checkpointing and the gradient-safe rules). On the 2-core test CPU,
-    float32, 2 devices, batch 4096: ~2.5x the rollouts/s of ``jax.vmap``, for ~1.5x its compile
-    time (``docs/performance.md``): worth it for large sweeps, not for a handful of rollouts.
+    through it keeps the checkpointing and the gradient-safe rules). On a CPU it is faster
+    than ``jax.vmap`` for large batches and slower to compile (``docs/performance.md``):
+    worth it for large sweeps, not for a handful of rollouts.
 
     Args:
         sim: the simulation (shared when its ``in_axes`` entry is ``None``).

@@ -183,6 +183,19 @@ def setup(
     return out if key is None else with_band(out, key)
 
 
+def as_setup(
+    x: Scenario | Setup, controller: str | tuple[Controller, Any] = "smc", *, nets=None, warn=False
+) -> Setup:
+    """``x`` if it is a :class:`Setup`, else :func:`setup` of the scenario ``x`` with
+    ``controller``, ``nets`` and ``warn`` (studies take either and turn a scenario into its
+    setup at once)."""
+    if isinstance(x, Setup):
+        if not (isinstance(controller, str) and controller == "smc") or nets is not None:
+            raise ConfigError("controller and nets are the setup's own: give them to setup()")
+        return x
+    return setup(x, controller, nets=nets, warn=warn)
+
+
 def with_band(s: Setup, key) -> Setup:
     """``s`` with its reach band resolved: unchanged if it has one, else the band of the
     noise floor of its nominal rollout started on the surface with ``key``."""

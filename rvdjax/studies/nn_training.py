@@ -23,6 +23,7 @@ see there too, and with the measurement latency's delay:
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 from typing import Any, NamedTuple
@@ -52,11 +53,11 @@ from rvdjax.control.networks import (
     td_error,
     value,
 )
-from rvdjax.control.smc import reaching_law
+from rvdjax.control.smc import FixedTimeSMC, reaching_law
 from rvdjax.core import lie
 from rvdjax.core.dynamics import PlantState, RelativeState
 from rvdjax.sim import build, closed_loop
-from rvdjax.sim.setup import setup
+from rvdjax.sim.setup import Setup, as_setup, setup
 
 __all__ = [
     "scenario_b",
@@ -171,17 +172,28 @@ def _collect_batch(sim, period, rels, ks1, ks2, keys):
     return jax.vmap(lambda r, a, b, k: _collect_one(sim, period, r, a, b, k))(rels, ks1, ks2, keys)
 
 
-def collect(scn: Scenario, n_per_scenario: int, key, *, scenarios=("A", "B")) -> Dataset:
-    """Conventional fixed-time SMC rollouts of scenario A (``scn``) and B (:func:`scenario_b`).
+def _smc_setup(x: Scenario | Setup) -> Setup:
+    """The conventional SMC's setup of ``x`` (a scenario, or a setup of that controller)."""
+    s = as_setup(x)
+    if not isinstance(s.sim.controller, FixedTimeSMC):
+        raise ConfigError(f"need a setup of the conventional SMC ('smc'), not {s.controller!r}")
+    return s
+
+
+def collect(scn: Scenario | Setup, n_per_scenario: int, key, *, scenarios=("A", "B")) -> Dataset:
+    """Conventional fixed-time SMC rollouts of scenario A (``scn``, or its ``"smc"`` setup)
+    and B (:func:`scenario_b`).
 
     ``n_per_scenario`` rollouts each, noise as in ``scn``; rollout ``i`` has gains
     ``ks0 * gain_spread^U(-1, 1)`` per axis and noise key from ``key``. One jitted call.
     """
+    s = _smc_setup(scn)
+    scn = s.scenario
     cfg = scn.nn
     P = cfg.period_steps
-    dtype = build.resolve_dtype(scn.sim.dtype)
+    dtype = s.dtype
     # every period recorded (the ticks and the periods between them), whatever sim.save_every
-    sim = setup(scn.replace(sim={"save_every": 1})).sim
+    sim = dataclasses.replace(s.sim, save_every=1)
     if sim.n_steps // P < 4:
         raise ValueError(
             f"sim.horizon / sim.dt = {sim.n_steps} control periods give "
@@ -367,7 +379,7 @@ def _flat(a):
 
 
 def train(
-    scn: Scenario,
+    scn: Scenario | Setup,
     *,
     seed: int | None = None,
     train_steps: int | None = None,
@@ -375,26 +387,29 @@ def train(
     heldout_rollouts: int | None = None,
     verbose: bool = False,
 ) -> tuple[Networks, dict[str, Any]]:
-    """Offline training of the three networks (module doc); returns ``(networks, report)``.
+    """Offline training of the three networks (module doc) on ``scn`` (a scenario, or its
+    ``"smc"`` setup); returns ``(networks, report)``.
 
     Budget and hyperparameters from ``scn.nn`` (the keyword arguments override it). The report
     holds the dataset sizes, the losses before and after training on the training and the
     held-out rollouts (estimator also against the true ``rho`` and the persistence model
     ``rho_e(t+1) = rho(t)``), the loss histories' ends and the wall times.
     """
+    s = _smc_setup(scn)
+    scn = s.scenario
     cfg = scn.nn
     seed = cfg.seed if seed is None else seed
     steps = cfg.train_steps if train_steps is None else train_steps
     n_train = cfg.train_rollouts if train_rollouts is None else train_rollouts
     n_held = cfg.heldout_rollouts if heldout_rollouts is None else heldout_rollouts
-    dtype = build.resolve_dtype(scn.sim.dtype)
+    dtype = s.dtype
     key = jax.random.key(seed)
     k_init, k_data = jax.random.split(key)
     log = (lambda m: print(f"nn.train: {m}", flush=True)) if verbose else (lambda m: None)
 
     t0 = time.perf_counter()
     scales = build.nn_scales(scn, dtype)
-    ds = collect(scn, n_train + n_held, k_data)
+    ds = collect(s, n_train + n_held, k_data)
     # rollouts [0, n) are scenario A, [n, 2n) scenario B: split each into train / held-out
     n = n_train + n_held
     tr_idx = np.r_[0:n_train, n : n + n_train]
@@ -427,7 +442,7 @@ def train(
     nets = eqx.tree_at(lambda q: q.critic, nets, crit)
 
     # 3. gain network
-    gains = build.smc_params(scn, dtype).gains
+    gains = s.sim.params.gains
     ks0 = (gains.ks1, gains.ks2)
     carr = tuple(
         c(v) for v in (cfg.gain_floor, cfg.gain_cap, cfg.value_weight, cfg.gain_reg, ds.l1, ds.l2)
@@ -500,7 +515,7 @@ def _true_grads(sim_tick, ks, rho_true, sigma_true, keys, n_noise, scale):
 
 
 def gradient_agreement(
-    scn: Scenario,
+    scn: Scenario | Setup,
     nets: Networks,
     *,
     n_rollouts: int = 4,
@@ -520,6 +535,7 @@ def gradient_agreement(
     median magnitudes. Unguided, undelayed scenarios only (it restarts the plant from states
     rebuilt from the errors against ``D``).
     """
+    scn = _smc_setup(scn).scenario
     if scn.guidance.enabled or scn.noise.latency_steps:
         raise ConfigError(
             "gradient_agreement rebuilds states from the errors against the fixed docked "

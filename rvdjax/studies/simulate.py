@@ -29,7 +29,7 @@ from rvdjax.plots.flight import flight_figure
 from rvdjax.sim import metrics, report
 from rvdjax.sim.closed_loop import TRAJECTORY_FIELDS
 from rvdjax.sim.resources import RECORD_VALUES, check_fits, trajectory_bytes
-from rvdjax.sim.setup import Setup, compile_evaluate, floor_to_host, setup
+from rvdjax.sim.setup import Setup, as_setup, compile_evaluate, floor_to_host
 
 __all__ = [
     "run",
@@ -102,7 +102,7 @@ def run(
     the command prints. Raises :class:`RunawayError` (nothing written) for a runaway.
     """
     t_start = time.perf_counter() if t_start is None else t_start
-    s = scn if isinstance(scn, Setup) else setup(scn, warn=True)
+    s = as_setup(scn, warn=True)
     scn = s.scenario
     check_memory(s)
     key = jax.random.key(scn.sim.seed)

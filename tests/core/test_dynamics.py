@@ -452,7 +452,9 @@ def test_error_twist_identities_and_port_error():
     xs[1, :3] = 0.0  # pure translation
     hs = np.stack([Dn @ sla.expm(np_hat6(x)) for x in xs])
     np.testing.assert_array_equal(hs[0], Dn)
-    rel = jax.vmap(dyn.RelativeState)(  # batched
+    rel = jax.vmap(
+        dyn.RelativeState
+    )(  # batched
         jnp.asarray(hs[:, :3, :3]), jnp.asarray(hs[:, :3, 3]), jnp.zeros((N_RANDOM, 6))
     )
     rho = np.asarray(error_twist_b(rel, D))

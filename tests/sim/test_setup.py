@@ -13,9 +13,11 @@ import numpy as np
 import pytest
 
 from rvdjax import montecarlo, tune
-from rvdjax.config import Scenario
+from rvdjax.config import ConfigError, Scenario
+from rvdjax.control.nn_smc import NNSMC
 from rvdjax.sim import devices
-from rvdjax.sim.setup import Setup, evaluate, rollout_metrics, setup
+from rvdjax.sim.setup import Setup, as_setup, evaluate, rollout_metrics, setup
+from rvdjax.studies import nn_training
 
 COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
 
@@ -83,6 +85,16 @@ def test_provenance_follows_the_values_and_traceable_drops_the_host_fields():
     # the traceable setups of the two scenarios have one structure: one compile for both
     assert jax.tree.structure(tr) == jax.tree.structure(t.traceable())
     assert isinstance(tr, Setup) and s.horizon == pytest.approx(0.05)
+
+
+def test_studies_take_a_setup_or_a_scenario():
+    s = setup(SCN)
+    assert as_setup(s) is s
+    assert as_setup(SCN).provenance == s.provenance  # a scenario is set up at once
+    with pytest.raises(ConfigError, match="setup's own"):
+        as_setup(s, "nn_smc")  # a setup's controller is its own
+    with pytest.raises(ConfigError, match="conventional SMC"):
+        nn_training.collect(setup(SCN, (NNSMC(), None)), 2, jax.random.key(0))
 
 
 def test_rollout_metrics_are_the_metrics_of_the_trajectory():

@@ -47,12 +47,12 @@ from rvdjax.control.smc import sliding_time_bound
 from rvdjax.io.atomic import atomic_write, atomic_write_json, atomic_write_npz
 from rvdjax.plots.approach import approach_3d
 from rvdjax.plots.studies import montecarlo_figures
-from rvdjax.sim.build import CONTROLLERS, periods
+from rvdjax.sim.build import periods
 from rvdjax.sim.devices import choose_engine, padded_size
 from rvdjax.sim.distributed import barrier
 from rvdjax.sim.report import criteria_note
 from rvdjax.sim.resources import RECORD_VALUES, check_fits, trajectory_bytes
-from rvdjax.sim.setup import Setup, floor_to_host, record_times, setup, with_band
+from rvdjax.sim.setup import Setup, as_setup, floor_to_host, record_times, with_band
 from rvdjax.studies.montecarlo import store
 from rvdjax.studies.montecarlo.rollout import (
     STORED_TRAJECTORY_KEYS,
@@ -152,31 +152,13 @@ def _check_resources(s: Setup, n: int, n_chunks: int, chunk_size: int, padded: i
     )
 
 
-def _setup(scn_or_setup, controller, nets) -> Setup:
-    """The sweep's setup: the one given, or that of a scenario with ``controller``."""
-    if isinstance(scn_or_setup, Setup):
-        if controller != "smc" or nets is not None:
-            raise MonteCarloError("controller and nets are the setup's: give them to sim.setup")
-        return scn_or_setup
-    if not isinstance(controller, str) and not (
-        isinstance(controller, tuple)
-        and len(controller) == 2
-        and isinstance(controller[0], Controller)
-    ):
-        raise MonteCarloError(
-            f"controller = {controller!r} is invalid: need a name of "
-            f"{', '.join(sorted(CONTROLLERS))} or a (Controller, params) pair"
-        )
-    return setup(scn_or_setup, controller, nets=nets)
-
-
 def controller_fingerprint(
     scn: Scenario, controller: str | tuple[Controller, Any] = "smc", nets: Networks | None = None
 ) -> str:
     """sha256 of what the controller is for this scenario (``sim.setup.fingerprint``): its
     class, its primitive static fields and every array of its parameters (e.g. network
     weights)."""
-    return _setup(scn, controller, nets).fingerprint
+    return as_setup(scn, controller, nets=nets).fingerprint
 
 
 def config_hash(
@@ -189,7 +171,7 @@ def config_hash(
     """The configuration hash of a sweep (``manifest.json``): sha256 of the resolved scenario's
     values, the seed and chunk size, the controller's name and fingerprint (not ``n``: the
     same command with a larger ``n`` extends the sweep)."""
-    s = _setup(scn, controller, nets)
+    s = as_setup(scn, controller, nets=nets)
     return store.sweep_hash(s.scenario, seed, chunk_size, s.controller, s.fingerprint)
 
 
@@ -235,7 +217,7 @@ def run_montecarlo(
         final barrier, read back from ``out``).
     """
     _check_args(n, seed, chunk_size)
-    s = _setup(scn, controller, nets)
+    s = as_setup(scn, controller, nets=nets)
     scn, name, fp = s.scenario, s.controller, s.fingerprint
     devices = list(jax.local_devices() if devices is None else devices)
     n_chunks = math.ceil(n / chunk_size)

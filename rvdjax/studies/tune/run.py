@@ -22,11 +22,10 @@ Gradients with bounded memory. The tuning rollouts run with ``Simulation.checkpo
 (``jax.checkpoint`` on each control period and on each block of ``record_every`` periods):
 reverse mode stores one carry and one record per block plus the carries of the block being
 differentiated, ``~ n_steps / record_every + record_every`` instead of every step's solver
-residuals (measured on the CPU, float64: 0.37 instead of 7.4 KB per rollout and control
-period at ``record_every = 1``, still linear in the horizon; ``record_every = 0`` picks the
-divisor of ``n_steps`` nearest its square root: memory ~ sqrt(n_steps), 8.4 MB for 256
-rollouts of 2000 periods, at the price of sampling the training objective's integrals every
-~sqrt(n_steps) periods, which over-weights the initial force spike in the limit term).
+residuals (still linear in the horizon at ``record_every = 1``; ``record_every = 0`` picks the
+divisor of ``n_steps`` nearest its square root: memory ~ sqrt(n_steps), at the price of
+sampling the training objective's integrals every ~sqrt(n_steps) periods, which over-weights
+the initial force spike in the limit term; measured in ``docs/performance.md``).
 ``tune.horizon`` truncates the training horizon (validation and test always use
 ``sim.horizon``, recording every control period).
 
