@@ -50,12 +50,15 @@ def register(sub) -> argparse.ArgumentParser:
     g.add_argument(
         "--quick",
         action="store_true",
-        help=f"seconds, for tests: {', '.join(QUICK_OVERRIDES)}, {QUICK_N} rollouts",
+        help=f"seconds, for tests, not for numbers: {', '.join(QUICK_OVERRIDES)}, "
+        f"{QUICK_N} rollouts",
     )
     g.add_argument(
         "--full",
         action="store_true",
-        help="full training budget: " + ", ".join(FULL_OVERRIDES),
+        help="full training budget: "
+        + ", ".join(FULL_OVERRIDES)
+        + " (default: the [nn] section's budget, a few minutes on 2 CPU cores)",
     )
     add_scenario_args(p, "--set nn.alpha=0")
     p.add_argument(

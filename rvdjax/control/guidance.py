@@ -4,24 +4,14 @@ The reference is the chaser's docked configuration moved back along the approach
 ``D(t) = T(q(t)) D`` with ``T(q)`` the translation by ``q`` (target frame): ``q`` is the
 offset of the chaser's centre of mass from its docked position, so the chaser keeps the
 docked attitude and its port is on the docking axis once ``q`` is. ``q(t)`` has three phases,
-all quintic in time (position, velocity and acceleration continuous):
+all quintic in time (position, velocity and acceleration continuous; :func:`quintic`):
 
-1. **transfer**, ``0 <= t - t0 <= T1``: from the first measured state ``(q0, v0)`` to the hold
-   point ``q_h = hold_distance * axis`` at rest,
-   ``q = q0 + (q_h - q0) s(tau) + v0 T1 h(tau)``, ``tau = (t - t0) / T1``, with
-   ``s = 10 tau^3 - 15 tau^4 + 6 tau^5`` and ``h = tau - 6 tau^3 + 8 tau^4 - 3 tau^5``
-   (``h(0) = 0, h'(0) = 1``, every other end value and derivative 0). Since
-   ``max |s''| = 10 / sqrt(3)`` and ``max |h''| = 3.9403`` on ``[0, 1]``,
-   ``|q''| <= 5.7735 |q_h - q0| / T1^2 + 3.9403 |v0| / T1``; ``T1`` is the smallest time
-   that keeps this at ``accel_max`` (:func:`transfer_time`, a quadratic in ``T1``);
+1. **transfer** from the first measured state to the hold point at rest, within
+   ``accel_max`` (:func:`make_plan`, :func:`transfer_time`);
 2. **hold** for ``hold_time``;
-3. **final approach** along the axis, ``q = q_h (1 - s(tau3))`` over
-   ``T3 = max(1.875 hold_distance / approach_speed, sqrt(5.7735 hold_distance / accel_max))``
-   (peak closing speed ``approach_speed``, peak acceleration within ``accel_max``); then
-   ``q = 0``: docked.
+3. **final approach** along the axis (:func:`final_time`); then ``q = 0``: docked.
 
-The phases add up without branches: the transfer's ``q`` is ``q_h`` from ``T1`` on and the
-final approach's is ``q_h`` until it starts, so ``q = q_1 + q_3 - q_h``.
+:func:`reference` evaluates ``(q, q', q'')`` at a time, without branches.
 """
 
 from __future__ import annotations
@@ -77,7 +67,13 @@ class Plan(eqx.Module):
 
 
 def quintic(tau: Float[Array, ""]) -> tuple[Float[Array, "3"], Float[Array, "3"]]:
-    """``([s, s', s''], [h, h', h''])`` of the quintic basis at ``tau`` (module doc)."""
+    """``([s, s', s''], [h, h', h''])`` of the quintic basis at ``tau``.
+
+    ``s = 10 tau^3 - 15 tau^4 + 6 tau^5`` and ``h = tau - 6 tau^3 + 8 tau^4 - 3 tau^5``
+    (``s(0) = 0, s(1) = 1``; ``h(0) = 0, h'(0) = 1``; every other end value and derivative
+    0). On ``[0, 1]``: ``max |s''| = 10 / sqrt(3)`` (:data:`S2_MAX`), ``max |h''| = 3.9403``
+    (:data:`H2_MAX`), ``max |s'| = 1.875``.
+    """
     t2 = tau * tau
     t3 = t2 * tau
     s = jnp.stack([10 * t3 - 15 * t3 * tau + 6 * t3 * t2, 30 * t2 - 60 * t3 + 30 * t2 * t2,
@@ -91,21 +87,36 @@ def transfer_time(
     distance: Float[Array, ""], speed: Float[Array, ""], accel_max: Float[Array, ""]
 ) -> Float[Array, ""]:
     """The smallest ``T1`` with ``5.7735 distance / T1^2 + 3.9403 speed / T1 <= accel_max``
-    (s): the positive root of ``a T^2 - 3.9403 v T - 5.7735 d = 0``; > 0 unless both are 0."""
+    (s): the positive root of ``a T^2 - 3.9403 v T - 5.7735 d = 0``; > 0 unless both are 0.
+
+    The transfer's ``q = q0 + (q_h - q0) s(tau) + v0 T1 h(tau)`` (:func:`make_plan`) has
+    ``|q''| <= max|s''| |q_h - q0| / T1^2 + max|h''| |v0| / T1 = 5.7735 |q_h - q0| / T1^2 +
+    3.9403 |v0| / T1``; ``T1`` keeps this at ``accel_max``.
+    """
     b = H2_MAX * speed
     T = (b + safe_sqrt(b * b + 4.0 * accel_max * S2_MAX * distance)) / (2.0 * accel_max)
     return jnp.maximum(T, jnp.finfo(T.dtype).tiny ** 0.5)
 
 
 def make_plan(g: Guidance, q0: Float[Array, "3"], v0: Float[Array, "3"], t0) -> Plan:
-    """The transfer from ``(q0, v0)`` at ``t0`` to the hold point (module doc)."""
+    """The transfer from ``(q0, v0)`` at ``t0`` to the hold point.
+
+    For ``0 <= t - t0 <= T1``, from the first measured state ``(q0, v0)`` to the hold point
+    ``q_h = hold_distance * axis`` at rest: ``q = q0 + (q_h - q0) s(tau) + v0 T1 h(tau)``,
+    ``tau = (t - t0) / T1`` (:func:`quintic`), ``T1`` from :func:`transfer_time`.
+    """
     qh = g.hold_distance * g.axis
     T1 = transfer_time(safe_norm(qh - q0), safe_norm(v0), g.accel_max)
     return Plan(q0, v0, jnp.asarray(t0, q0.dtype), T1)
 
 
 def final_time(g: Guidance) -> Float[Array, ""]:
-    """``T3``, the duration of the final approach (s, module doc)."""
+    """``T3``, the duration of the final approach (s).
+
+    The final approach is ``q = q_h (1 - s(tau3))`` along the axis over
+    ``T3 = max(1.875 hold_distance / approach_speed, sqrt(5.7735 hold_distance / accel_max))``
+    (peak closing speed ``approach_speed``, peak acceleration within ``accel_max``).
+    """
     d = g.hold_distance
     T = jnp.maximum(S1_MAX * d / g.approach_speed, safe_sqrt(S2_MAX * d / g.accel_max))
     return jnp.maximum(T, jnp.finfo(T.dtype).tiny ** 0.5)
@@ -114,7 +125,11 @@ def final_time(g: Guidance) -> Float[Array, ""]:
 def reference(
     g: Guidance, plan: Plan, t: Float[Array, ""]
 ) -> tuple[Float[Array, "3"], Float[Array, "3"], Float[Array, "3"]]:
-    """``(q, q', q'')`` of the reference at time ``t`` (m, m/s, m/s^2; target frame)."""
+    """``(q, q', q'')`` of the reference at time ``t`` (m, m/s, m/s^2; target frame).
+
+    The phases add up without branches: the transfer's ``q`` is ``q_h`` from ``T1`` on and
+    the final approach's is ``q_h`` until it starts, so ``q = q_1 + q_3 - q_h``.
+    """
     qh = g.hold_distance * g.axis
     T1 = plan.T1
     s, h = quintic(jnp.clip((t - plan.t0) / T1, 0.0, 1.0))

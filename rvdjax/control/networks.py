@@ -1,51 +1,15 @@
 """Networks of the NN-tuned fixed-time SMC (paper Sec. 3.3) and their checkpoints.
 
-Three one-hidden-layer networks (sigmoid hidden layer, linear output; equations.md C11),
-each a flax ``linen`` module (:class:`MLP`) whose parameters are a plain pytree of arrays
-(``{"hidden": {"kernel", "bias"}, "output": {"kernel", "bias"}[, "skip": {"kernel"}]}``, the
-``"params"`` collection of ``MLP.init``), applied by the functional ``MLP.apply``: the
-closed loop stays a pure function of parameter pytrees inside ``jit``/``scan``/``vmap``/
-``grad``, with no module state to carry. All three see the same 36 features, at network
-tick ``t`` (every ``nn.period_steps`` control periods; ``t - 1`` is the previous tick)::
-
-    x(t) = [n(rho(t)), n(rho(t-1)), n(s(t)), n(s(t-1)), n(phi_s(t)), n(phi_s(t-1))],
-    n(v) = asinh(v / scale)     (per component; scales: [nn] rho_scale, s_scale, phi_scale)
-
-``rho`` is the measured error twist, ``s`` the sliding variable and ``phi_s`` the reaching-phase
-control of Eq. 20 corrected (C10): ``phi_s = -ks1 sig^l1(s) - ks2 sig^l2(s)`` (units of
-``s_dot``). ``asinh`` is linear for ``|v| << scale`` and logarithmic beyond, so the same
-network sees the noise-level steady state (the default scales are the steady-state standard
-deviations of the measured quantities under the paper's noise) and the initial transient
-(``|s| ~ 300``) without saturating the optimiser. The scales are stored with the weights.
-
-* **Gain network** ``G``: 36 -> hidden -> 12, offsets ``u = [u1; u2]`` of the reaching gains.
-  Gains stay in a band around their static part ``ks0`` (positive, so the fixed-time argument
-  applies with ``ks >= floor ks0``, and bounded, so the sampled reaching law stays stable)::
-
-      ks = ks0 (floor + (cap - floor) logistic(z0 + u)),   z0 = log((1 - floor) / (cap - 1))
-
-  which is exactly ``ks0`` at ``u = 0`` (:func:`band_gains`). The output layer starts at zero:
-  an untrained gain network is the conventional SMC.
-* **Estimator (actor)** ``E``: 36 -> hidden -> 6 plus a linear skip from the inputs; predicts
-  ``y_e = n(rho_e(t+1))``, the next tick's measured ``rho`` in the normalised coordinates
-  (``rho_e = rho_scale sinh(y_e)``). It starts as the persistence model ``rho_e(t+1) = rho(t)``.
-* **Critic** ``V``: 36 -> hidden -> 1 (the paper's ``V = sum_j W_h0 Y_h,j``), trained on the TD
-  error of C13, ``delta = R(t) + g V(t) - V(t-1)``, with the reward of the transition
-  ``t-1 -> t``: ``R(t) = -r1 ||n(rho_e(t)) - n(rho(t))||^2 - r2 mean ||n(a_c)||^2``, the mean
-  over the control periods of ``[t-1, t)`` (``a_c = I_c^-1 phi_c``, the commanded acceleration,
-  normalised by ``phi_scale``; the paper's ``phi_c`` in N, N m mixes units). So ``V(x(t-1))``
-  scores the control chosen at ``t - 1`` (``phi_s(t-1)`` is one of its inputs): it is the
-  action value the gain network is trained against.
-
-Cost (our reading of the paper's ambiguous ``J``): the predicted next-tick tracking error
-``J(t) = 1/2 ||y_e(t+1)||^2`` (:func:`cost`), which depends on the gains through
-``phi_s(t)``, an input of the estimator. ``dJ/du`` comes from ``jax.grad`` through ``E``.
-Their offline training is ``rvdjax.studies.nn_training``.
-
-Checkpoints (:func:`save`, :func:`load`) go through the project's codec
-(``rvdjax.io.checkpoint``: an ``.npz`` with a format name, version and the network shapes);
-loading a file of another format, version or shape is a ``CheckpointError`` naming what
-differs.
+Three one-hidden-layer networks (sigmoid hidden layer, linear output; equations.md C11), each
+a flax ``linen`` :class:`MLP` applied functionally (:func:`mlp`), so that the closed loop stays
+a pure function of parameter pytrees inside ``jit``/``scan``/``vmap``/``grad``, with no module
+state to carry. All three see the same 36 features of a network tick (:func:`features`). The
+gain network ``G`` gives offsets of the reaching gains within a band around their static part
+(:func:`band_gains`; untrained, it is the conventional SMC); the estimator (actor) ``E``
+predicts the next tick's measured ``rho`` (:func:`estimate`), and its predicted tracking error
+is the cost ``J`` (:func:`cost`) whose ``dJ/du`` comes from ``jax.grad`` through ``E``; the
+critic ``V`` learns the action value of the TD error of C13 (:func:`value`). Their offline
+training is ``rvdjax.studies.nn_training``; checkpoints: :func:`save`, :func:`load`.
 """
 
 from __future__ import annotations
@@ -112,7 +76,12 @@ def _six(pair, dtype) -> Array:
 
 class Scales(eqx.Module):
     """Feature scales ``[6]`` each (rotational components first): ``rho`` (rad, m), ``s``
-    (rad/s, m/s), ``phi`` (of ``phi_s`` and of the commanded acceleration, rad/s^2, m/s^2)."""
+    (rad/s, m/s), ``phi`` (of ``phi_s`` and of the commanded acceleration, rad/s^2, m/s^2).
+
+    The defaults (``[nn]`` rho_scale, s_scale, phi_scale) are the steady-state standard
+    deviations of the measured quantities under the paper's noise; the scales are stored with
+    the weights (:func:`save`).
+    """
 
     rho: Array
     s: Array
@@ -143,7 +112,20 @@ def features(
     phi_prev: Float[Array, "... 6"],
     scales: Scales,
 ) -> Float[Array, "... 36"]:
-    """The 36 network inputs at a tick (module doc). Each argument ``[6]`` (or ``[..., 6]``)."""
+    """The 36 network inputs at a tick. Each argument ``[6]`` (or ``[..., 6]``).
+
+    At network tick ``t`` (every ``nn.period_steps`` control periods; ``t - 1`` is the
+    previous tick)::
+
+        x(t) = [n(rho(t)), n(rho(t-1)), n(s(t)), n(s(t-1)), n(phi_s(t)), n(phi_s(t-1))],
+        n(v) = asinh(v / scale)     (per component, :func:`normalise`)
+
+    ``rho`` is the measured error twist, ``s`` the sliding variable and ``phi_s`` the
+    reaching-phase control of Eq. 20 corrected (C10): ``phi_s = -ks1 sig^l1(s) - ks2
+    sig^l2(s)`` (units of ``s_dot``). ``asinh`` is linear for ``|v| << scale`` and logarithmic
+    beyond, so the same network sees the noise-level steady state and the initial transient
+    (``|s| ~ 300``) without saturating the optimiser.
+    """
     return jnp.concatenate(
         [
             normalise(rho, scales.rho),
@@ -164,7 +146,12 @@ class MLP(nn.Module):
     """``x -> output(sigmoid(hidden(x))) (+ skip(x))``: one sigmoid hidden layer of width
     ``hidden``, a linear output of ``out`` (``zero_output``: its kernel starts at 0, so the
     network starts at its output bias, 0), and with ``skip`` a linear map of the inputs
-    added (no bias; starts at 0). Glorot-uniform kernels otherwise, zero biases."""
+    added (no bias; starts at 0). Glorot-uniform kernels otherwise, zero biases.
+
+    Its parameters are a plain pytree of arrays, the ``"params"`` collection of
+    ``MLP.init``: ``{"hidden": {"kernel", "bias"}, "output": {"kernel", "bias"}[, "skip":
+    {"kernel"}]}``, applied by the functional ``MLP.apply`` (:func:`mlp`).
+    """
 
     hidden: int
     out: int
@@ -227,17 +214,33 @@ def init_networks(key, hidden: int, scales: Scales, dtype=jnp.float64) -> Networ
 
 
 def gain_offset(nets: Networks, x: Float[Array, "... 36"]) -> Float[Array, "... 12"]:
-    """``u = G(x)`` ``[12]``: offsets of ``[ks1; ks2]`` in the coordinates of :func:`band_gains`."""
+    """``u = G(x)`` ``[12]``: offsets of ``[ks1; ks2]`` in the coordinates of :func:`band_gains`.
+
+    The gain network: 36 -> hidden -> 12. Its output layer starts at zero, so an untrained
+    gain network is the conventional SMC.
+    """
     return mlp(nets.gain, x)
 
 
 def estimate(nets: Networks, x: Float[Array, "... 36"]) -> Float[Array, "... 6"]:
-    """``y_e = E(x)`` ``[6]``: predicted ``n(rho)`` at the next tick."""
+    """``y_e = E(x)`` ``[6]``: predicted ``n(rho)`` at the next tick.
+
+    The estimator (actor): 36 -> hidden -> 6 plus a linear skip from the inputs; ``y_e =
+    n(rho_e(t+1))``, the next tick's measured ``rho`` in the normalised coordinates
+    (``rho_e = rho_scale sinh(y_e)``). It starts as the persistence model
+    ``rho_e(t+1) = rho(t)`` (:func:`init_networks`).
+    """
     return mlp(nets.estimator, x)
 
 
 def value(nets: Networks, x: Float[Array, "... 36"]) -> Float[Array, "..."]:
-    """``V(x)``, scalar (``[...]`` for batched ``x``)."""
+    """``V(x)``, scalar (``[...]`` for batched ``x``).
+
+    The critic: 36 -> hidden -> 1 (the paper's ``V = sum_j W_h0 Y_h,j``), trained on the TD
+    error of C13 (:func:`td_error`) with the reward of the transition ``t-1 -> t``
+    (:func:`reward`). So ``V(x(t-1))`` scores the control chosen at ``t - 1`` (``phi_s(t-1)``
+    is one of its inputs): it is the action value the gain network is trained against.
+    """
     return mlp(nets.critic, x)[..., 0]
 
 
@@ -252,14 +255,21 @@ def band_gains(
 ) -> Float[Array, "... 6"]:
     """``ks = ks0 (floor + (cap - floor) logistic(z0 + u))``, ``z0 = log((1-floor)/(cap-1))``.
 
-    ``floor ks0 < ks < cap ks0`` for every ``u`` and ``ks = ks0`` at ``u = 0``.
+    ``floor ks0 < ks < cap ks0`` for every ``u`` and ``ks = ks0`` at ``u = 0``: the gains stay
+    positive, so the fixed-time argument applies with ``ks >= floor ks0``, and bounded, so the
+    sampled reaching law stays stable.
     """
     z0 = jnp.log((1.0 - floor) / (cap - 1.0))
     return ks0 * (floor + (cap - floor) * jax.nn.sigmoid(z0 + u))
 
 
 def cost(y_e: Float[Array, "... 6"]) -> Float[Array, "..."]:
-    """``J = 1/2 ||y_e||^2``: the predicted next-tick tracking error (normalised)."""
+    """``J = 1/2 ||y_e||^2``: the predicted next-tick tracking error (normalised).
+
+    Our reading of the paper's ambiguous ``J`` (C13): ``J(t) = 1/2 ||y_e(t+1)||^2`` depends on
+    the gains through ``phi_s(t)``, an input of the estimator (:func:`predicted_cost`), so
+    ``dJ/du`` comes from ``jax.grad`` through ``E``.
+    """
     return 0.5 * jnp.sum(y_e * y_e, axis=-1)
 
 
@@ -269,7 +279,8 @@ def reward(y_e_prev, rho, accel, scales: Scales, r1, r2):
     The reward of the transition ``t-1 -> t``: ``y_e_prev`` is the estimator's prediction of
     tick ``t`` made at ``t - 1``, ``rho`` the measured ``rho(t)``; ``accel`` ``[..., n, 6]``:
     the commanded accelerations ``I_c^-1 phi_c`` of the ``n`` control periods of
-    ``[t-1, t)``, i.e. the control chosen at ``t - 1``.
+    ``[t-1, t)``, i.e. the control chosen at ``t - 1``. The acceleration is normalised by
+    ``phi_scale`` because the paper's ``phi_c`` in N, N m mixes units.
     """
     e = y_e_prev - normalise(rho, scales.rho)
     a = normalise(accel, scales.phi)
@@ -332,7 +343,8 @@ def save(
     """Write ``nets`` to ``path`` (``rvdjax.io.checkpoint``, atomically).
 
     Stored: every array under ``"<network>/<name>"`` and ``"scales/<name>"``; the header holds
-    the format, version, shapes, the hidden width and ``meta``.
+    the format, version, shapes, the hidden width and ``meta`` (the project's codec: an
+    ``.npz`` with a format name, version and the network shapes).
     """
     checkpoint.save(
         path,

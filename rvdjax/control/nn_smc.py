@@ -1,48 +1,16 @@
 """The NN-tuned fixed-time SMC (paper Sec. 3.3): reaching gains from a network plus online
 momentum adaptation through the estimator, as a controller of ``rvdjax.sim.closed_loop``.
 
-Interface: ``rvdjax.control.base.Controller``; ``rvdjax.sim.build.controller(scn, "nn_smc",
-nets=nets)`` builds it and its parameters from a scenario (``nets``:
-``rvdjax.control.networks.Networks``).
-
-It wraps a ``FixedTimeSMC`` (field ``smc``) with all its options: ``guided`` (the errors
-``rho``, ``sigma_e`` are against the moving reference ``D(t)`` of the transfer planned at the
-first sample, equations.md C17; unguided, against ``D``: ``rho`` is the measured error twist),
-``saturation_aware`` and ``smooth`` (its law). Below, ``rho`` and ``s`` are those errors
-(``FixedTimeSMC.errors``): the networks and the estimator see the errors the law controls.
-
-Every ``period`` control samples (a *tick*, ``t - 1`` being the previous tick) the controller
-
-1. computes ``s(t)`` (Eq. 16) from the measurement and the 36 features ``x_G(t)`` of
-   ``rvdjax.control.networks.features``, with ``phi_s(t)`` at the gains in use (those of the
-   previous tick);
-2. gets the network's gain offsets ``u_net = G(x_G(t))``;
-3. online adaptation, the paper's momentum update with ``dJ/du`` by ``jax.grad`` through the
-   estimator (equations.md C11: not the paper's hand-written backprop)::
-
-       m(t) = -alpha dJ/du + gamma m(t-1) + gamma (1 - gamma) m(t-2),
-       J(u) = 1/2 ||E(x_E(u))||^2,  evaluated at u = u_net + gamma m(t-1) + gamma (1-gamma) m(t-2)
-
-   where ``x_E(u)`` are the features with ``phi_s(t)`` at the gains ``band_gains(u)``: ``J``
-   is the estimator's predicted tracking error at the next tick if those gains act now.
-   Reading: ``m`` is the paper's "variable part" ``Delta k`` of the gains (``ks = ks + Delta
-   ks``, static part ``ks0``), so the recursion is a stable filter of the gradient
-   (``gamma + gamma (1 - gamma) < 1``), not an unbounded integrator;
-4. applies ``ks1, ks2 = band_gains(u_net + m)`` (``floor ks0 < ks < cap ks0``) in the control
-   law of Eq. 18 (corrected, ``smc.law``: guided, saturation-aware, smooth as configured)
-   until the next tick.
-
-Between ticks the gains are held and the law runs at every sample. Everything is pure
-``jax.numpy``: the controller state (counter, previous-tick features, momentum terms,
-prediction; guided, the plan) is carried by the closed loop's ``lax.scan``, so rollouts
-``vmap`` and the whole loop differentiates (``jax.grad`` of a rollout metric with respect
-to ``NNSMCParams``). In ``mode = "continuous"`` the tick's gains are re-evaluated at each
-solver stage from that stage's measurement (the state advances once per period).
-
-Fixed time: with ``ks >= floor ks0`` at all times, each ``s_i`` still reaches 0 within
-``reaching_time_bound(floor ks1_0, floor ks2_0, l1, l2)`` (``NNSMC.guaranteed_reach_time``;
-like the SMC's, the bound assumes unbounded inputs: it does not hold with
-``smc.saturation_aware``).
+:class:`NNSMC` wraps a ``FixedTimeSMC`` with all its options (guided, saturation-aware,
+smooth; equations.md C17) and replaces its constant reaching gains: every ``period`` control
+samples (a *tick*) the gain network of ``rvdjax.control.networks`` proposes offsets, the
+paper's momentum update corrects them with ``dJ/du`` by ``jax.grad`` through the estimator
+(C11, not the paper's hand-written backprop), and the gains, held until the next tick, stay in
+a band ``floor ks0 < ks < cap ks0`` around the static ones, so the fixed-time bound of C9
+still holds with the floor gains (:meth:`NNSMC.guaranteed_reach_time`). Everything is pure
+``jax.numpy``: rollouts ``vmap`` and the whole loop differentiates with respect to
+``NNSMCParams``. Built from a scenario by ``rvdjax.sim.build.controller(scn, "nn_smc",
+nets=nets)``.
 """
 
 from __future__ import annotations
@@ -119,9 +87,22 @@ class NNSMCState(ControllerState):
 
 
 class NNSMC(Controller):
-    """NN-tuned fixed-time SMC (module doc). ``smc``: the wrapped SMC (its static options:
-    ``guided``, ``saturation_aware``, ``smooth``); ``period``: control samples per network
-    tick; ``online``: run the momentum adaptation (``False``: offline-trained gains only)."""
+    """NN-tuned fixed-time SMC. ``smc``: the wrapped SMC (its static options: ``guided``,
+    ``saturation_aware``, ``smooth``); ``period``: control samples per network tick;
+    ``online``: run the momentum adaptation (``False``: offline-trained gains only).
+
+    The interface is ``rvdjax.control.base.Controller``; ``nets`` of the builder is a
+    ``rvdjax.control.networks.Networks``. With ``guided`` the errors ``rho``, ``sigma_e`` are
+    against the moving reference ``D(t)`` of the transfer planned at the first sample
+    (equations.md C17); unguided, against ``D`` (``rho`` is the measured error twist). The
+    networks and the estimator see these errors (``FixedTimeSMC.errors``), the ones the law
+    controls. At each tick :meth:`gains` runs; between ticks the gains are held and the law
+    runs at every sample. The controller state (counter, previous-tick features, momentum
+    terms, prediction; guided, the plan) is carried by the closed loop's ``lax.scan``, so
+    ``jax.grad`` of a rollout metric with respect to ``NNSMCParams`` goes through the whole
+    loop. In ``mode = "continuous"`` the tick's gains are re-evaluated at each solver stage
+    from that stage's measurement (the state advances once per period).
+    """
 
     smc: FixedTimeSMC = FixedTimeSMC()
     period: int = eqx.field(static=True, default=10)
@@ -141,7 +122,12 @@ class NNSMC(Controller):
     @staticmethod
     def guaranteed_reach_time(params: NNSMCParams) -> float:
         """Fixed-time reaching bound that holds for any gains in the band (s): the bound of
-        the floor gains ``gain_floor * ks0`` (max over the six axes)."""
+        the floor gains ``gain_floor * ks0`` (max over the six axes).
+
+        With ``ks >= floor ks0`` at all times, each ``s_i`` still reaches 0 within
+        ``reaching_time_bound(floor ks1_0, floor ks2_0, l1, l2)``; like the SMC's, the bound
+        assumes unbounded inputs: it does not hold with ``smc.saturation_aware``.
+        """
         g, f = params.smc.gains, np.asarray(params.gain_floor)
         ks1, ks2 = f * np.asarray(g.ks1), f * np.asarray(g.ks2)
         return float(np.max(reaching_time_bound(ks1, ks2, np.asarray(g.l1), np.asarray(g.l2))))
@@ -173,7 +159,25 @@ class NNSMC(Controller):
         """The tick update: ``(ks1, ks2, s, new tick fields)`` as if ``meas`` were at a tick.
 
         ``plan``: the reference's plan when guided (``smc.plan``); ``rho``, ``s`` are the
-        errors against it (``FixedTimeSMC.errors``; unguided: the measured ``rho``).
+        errors against it (``FixedTimeSMC.errors``; unguided: the measured ``rho``). At tick
+        ``t`` (``t - 1`` the previous tick):
+
+        1. computes ``s(t)`` (Eq. 16) from the measurement and the 36 features ``x_G(t)`` of
+           ``rvdjax.control.networks.features``, with ``phi_s(t)`` at the gains in use (those
+           of the previous tick);
+        2. gets the network's gain offsets ``u_net = G(x_G(t))``;
+        3. online adaptation, the paper's momentum update with ``dJ/du`` by ``jax.grad``
+           through the estimator (equations.md C11)::
+
+               m(t) = -alpha dJ/du + gamma m(t-1) + gamma (1 - gamma) m(t-2),
+               J(u) = 1/2 ||E(x_E(u))||^2,  at u = u_net + gamma m(t-1) + gamma (1-gamma) m(t-2)
+
+           where ``x_E(u)`` are the features with ``phi_s(t)`` at the gains ``band_gains(u)``:
+           ``J`` is the estimator's predicted tracking error at the next tick if those gains
+           act now;
+        4. returns ``ks1, ks2 = band_gains(u_net + m)`` (``floor ks0 < ks < cap ks0``) for the
+           control law of Eq. 18 (corrected, ``smc.law``: guided, saturation-aware, smooth as
+           configured) until the next tick.
         """
         g = params.smc.gains
         nets = params.nets
@@ -194,6 +198,9 @@ class NNSMC(Controller):
             )
         else:
             grad = jnp.zeros_like(prior)
+        # m is the paper's "variable part" Delta k of the gains (ks = ks + Delta ks, static
+        # part ks0), so the recursion is a stable filter of the gradient
+        # (gamma + gamma (1 - gamma) < 1), not an unbounded integrator
         m = momentum_update(grad, state.m1, state.m2, params.alpha, gam)  # stays 0 offline
         u = u_net + m
         ks1 = band_gains(u[:6], g.ks1, floor, cap)

@@ -1,63 +1,17 @@
 """Fixed-time sliding-mode control on SE(3) (Sec. 3.1, Eq. 16-18 corrected: equations.md C4-C9).
 
-Sliding surface (Eq. 16), per component::
+Per component (rotation first), with ``sig^l(x) = sign(x) |x|^l`` (Definition 1, C8), the
+sliding surface (Eq. 16, :func:`sliding_surface`) and the reaching law (Eq. 17,
+:func:`reaching_law`)::
 
-    s = sigma + k1 sig^l1(rho) + k2 sig^l2(rho),         0 < l1 < 1 < l2, k1, k2 > 0.
+    s = sigma + k1 sig^l1(rho) + k2 sig^l2(rho),     0 < l1 < 1 < l2,  k1, k2 > 0,
+    s_dot = -ks1 sig^l1(s) - ks2 sig^l2(s),         per-axis ks1, ks2 > 0.
 
-Reaching law (Eq. 17), per component with per-axis gains ``ks1, ks2 > 0``::
-
-    s_dot = -ks1 sig^l1(s) - ks2 sig^l2(s).
-
-Control law (Eq. 18 corrected). With ``sigma_dot = a(x) + I_c^-1 (phi_c + phi_d)``
-(``rvdjax.core.dynamics.relative_drift``) and ``rho_dot = G(rho) sigma``, ``G = J_r^-1``
-(C6)::
-
-    phi_c = I_c_nom [ -a_nom(x) - (Q1 + Q2) G(rho) sigma - ks1 sig^l1(s) - ks2 sig^l2(s) ],
-    Q1 = diag(k1 l1 |rho|^(l1-1)),  Q2 = diag(k2 l2 |rho|^(l2-1)).
-
-* The controller uses its nominal model only (mass, inertia scaled by the mismatch factors)
-  and never reads the disturbance (C5: Eq. 18 cancels ``phi_d``, which Assumption 1
-  says is unknown).
-* The reaching term is multiplied by ``I_c`` so that Eq. 17 holds per component (C5).
-* The inertia is applied once (C4).
-* ``Q1`` is singular at ``rho_i = 0`` for ``l1 < 1`` (C7): we use
-  ``|rho_i|^(l-1) -> (rho_i^2 + eps^2)^((l-1)/2)`` with ``eps = q1_epsilon``, smooth and
-  gradient-safe, for both ``Q1`` and ``Q2`` (for ``Q2`` this only adds
-  ``k2 l2 eps^(l2-1)`` at ``rho_i = 0``, 7.5e-3 at the defaults, and keeps its gradient in
-  ``l2`` finite). It only changes the feed-forward of ``d/dt sig^l(rho)`` inside
-  ``|rho_i| < eps``; the surface itself is exact.
-
-Fixed time (Lemma 1 corrected, C9): each ``s_i`` reaches 0 within
-``T_reach = 1/(ks1 (1-l1)) + 1/(ks2 (l2-1))`` from any initial value (4 s for the defaults).
-This bounds the *reaching phase* only. On ``s = 0`` the sliding phase
-``rho_dot = -G(rho) (k1 sig^l1(rho) + k2 sig^l2(rho))`` needs its own time (``G != I``;
-``sliding_time_bound`` gives the ``G = I`` idealisation).
-
-Tracking a moving reference (equations.md C17). With guidance (``FixedTimeSMC(guided=True)``,
-``rvdjax.control.guidance``) the docked configuration ``D`` becomes ``D(t) = T(q(t)) D`` and
-the error ``E = D(t)^-1 h``. Then ``E_dot = E hat(sigma_e)`` with the error twist
-``sigma_e = sigma - Ad_{E^-1} zeta_D = sigma - [0; R_h^T q']`` (``zeta_D`` the body velocity of
-``D(t)``, a pure translation), ``rho_dot = G(rho) sigma_e``, and
-``d/dt [0; R_h^T q'] = [0; R_h^T q'' - sigma_w x R_h^T q']``. The surface of Eq. 16 on
-``(rho, sigma_e)`` and the law
-
-    phi_c = I_c_nom [ -a_nom(x) - (Q1 + Q2) G(rho) sigma_e + [0; R_h^T q'' - sigma_w x R_h^T q']
-                      - ks1 sig^l1(s) - ks2 sig^l2(s) ]
-
-give the same reaching law; with ``q = 0`` it is the law above.
-
-Saturation-aware reaching (``saturation_aware=True``; in the spirit of the saturated reaching
-laws of e.g. Zhuang & Song, ISA Trans. 2023, doi:10.1016/j.isatra.2023.04.013): per axis, the
-feed-forward part of the commanded acceleration is served first and the reaching term is
-clipped to what is left of the limit, ``|r_i| <= max(A_i - |ff_i|, 0)`` with
-``A = [torque_limit / J_ii; force_limit / m]`` of the nominal model, so that saturation cuts
-the convergence rate, never the cancellation of the drift and of the reference's
-acceleration. The fixed-time bound then no longer holds (it assumes unbounded inputs); the
-simulator measures the reach time.
-
-Sampled-data limit: at control period ``dt`` the discrete reaching law
-``s_{k+1} = s_k - dt ks2 sig^l2(s_k)`` overshoots and diverges once
-``dt ks2 |s|^(l2-1) > 2``; ``sampled_stability_margin`` reports it.
+:class:`FixedTimeSMC` realises the reaching law with the control law of Eq. 18 corrected
+(:meth:`FixedTimeSMC.law`), from its nominal model only, never reading the disturbance (C5).
+Each ``s_i`` then reaches 0 within a fixed time (:func:`reaching_time_bound`, C9). Options:
+tracking the moving approach reference (``guided``, C17), the saturation-aware reaching law
+(``saturation_aware``, C17) and smooth saturations (``smooth``, for gradients).
 """
 
 from __future__ import annotations
@@ -186,7 +140,12 @@ def reaching_time_bound(
 ):
     """Fixed-time bound of the reaching phase (Lemma 1, equations.md C9), per component (s).
 
-    ``T_reach = 1/(ks1 (1 - l1)) + 1/(ks2 (l2 - 1))``; numpy or jax inputs.
+    ``T_reach = 1/(ks1 (1 - l1)) + 1/(ks2 (l2 - 1))``: each ``s_i`` reaches 0 within it from
+    any initial value (4 s for the defaults); numpy or jax inputs. This bounds the *reaching
+    phase* only: on ``s = 0`` the sliding phase ``rho_dot = -G(rho) (k1 sig^l1(rho) + k2
+    sig^l2(rho))`` needs its own time (``G != I``; :func:`sliding_time_bound` gives the ``G = I``
+    idealisation). The bound assumes unbounded inputs: it does not hold with
+    ``FixedTimeSMC.saturation_aware`` (the simulator measures the reach time).
     """
     return 1.0 / (ks1 * (1.0 - l1)) + 1.0 / (ks2 * (l2 - 1.0))
 
@@ -212,8 +171,12 @@ def sampled_stability_margin(
     ks2: Real[ArrayLike, "..."],
     l2: Real[ArrayLike, "..."],
 ) -> Float[Array, "..."]:
-    """``dt ks2 |s|^(l2-1)``: the discrete reaching law diverges where this exceeds 2
-    (elementwise, broadcast: e.g. ``s [6]`` with ``ks2 [6]``, or scalars over a grid)."""
+    """``dt ks2 |s|^(l2-1)``: the sampled-data limit of the reaching law.
+
+    At control period ``dt`` the discrete reaching law ``s_{k+1} = s_k - dt ks2 sig^l2(s_k)``
+    overshoots and diverges where this exceeds 2 (elementwise, broadcast: e.g. ``s [6]`` with
+    ``ks2 [6]``, or scalars over a grid).
+    """
     return dt * ks2 * nonneg_pow(jnp.abs(s), l2 - 1.0)
 
 
@@ -223,10 +186,14 @@ def _blockdiag_apply(body, x):
 
 
 class FixedTimeSMC(Controller):
-    """The paper's fixed-time SMC (Eq. 16-18 corrected), optionally tracking the approach
-    reference (``guided``) and with the saturation-aware reaching law (``saturation_aware``);
-    module doc. ``smooth``: its own saturations by ``rvdjax.core.actuators.soft_clip`` (for
-    gradients, with smooth actuators). The interface is ``rvdjax.control.base.Controller``."""
+    """The paper's fixed-time SMC (Eq. 16-18 corrected, :meth:`law`).
+
+    ``guided``: track the approach reference ``D(t)`` of ``rvdjax.control.guidance`` instead of
+    the docked configuration ``D`` (:meth:`errors`, equations.md C17). ``saturation_aware``:
+    per axis, serve the feed-forward first and clip the reaching term to what is left of the
+    limit (:meth:`law`). ``smooth``: its own saturations by ``rvdjax.core.actuators.soft_clip``
+    (for gradients, with smooth actuators). The interface is ``rvdjax.control.base.Controller``.
+    """
 
     guided: bool = eqx.field(static=True, default=False)
     saturation_aware: bool = eqx.field(static=True, default=False)
@@ -255,7 +222,15 @@ class FixedTimeSMC(Controller):
         self, meas: Measurement, params: SMCParams, plan: Plan | None
     ) -> tuple[Float[Array, "6"], Float[Array, "6"], Float[Array, "6"]]:
         """``(rho, sigma_e, feed-forward)`` against ``D`` (unguided: ``meas.rho``, ``sigma``,
-        0) or against ``D(t)`` of the plan (module doc)."""
+        0) or against ``D(t)`` of the plan (equations.md C17).
+
+        Guided, ``D(t) = T(q(t)) D`` and ``E = D(t)^-1 h``; then ``E_dot = E hat(sigma_e)`` with
+        the error twist ``sigma_e = sigma - Ad_{E^-1} zeta_D = sigma - [0; R_h^T q']``
+        (``zeta_D``, the body velocity of ``D(t)``, is a pure translation),
+        ``rho_dot = G(rho) sigma_e``, and the feed-forward is
+        ``d/dt [0; R_h^T q'] = [0; R_h^T q'' - sigma_w x R_h^T q']``. With it the law on
+        ``(rho, sigma_e)`` gives the same reaching law; with ``q = 0`` it is the unguided law.
+        """
         sigma = meas.rel.sigma
         if not self.guided:
             return meas.rho, sigma, jnp.zeros_like(sigma)
@@ -292,6 +267,26 @@ class FixedTimeSMC(Controller):
     ) -> tuple[Float[Array, "3"], Float[Array, "3"], Float[Array, "6"]]:
         """Eq. 18 (corrected) with the reaching gains given (and the plan, when guided).
 
+        With ``sigma_dot = a(x) + I_c^-1 (phi_c + phi_d)`` (``relative_drift``) and
+        ``rho_dot = G(rho) sigma``, ``G = J_r^-1`` (C6)::
+
+            phi_c = I_c_nom [ -a_nom(x) - (Q1 + Q2) G(rho) sigma + ff
+                              - ks1 sig^l1(s) - ks2 sig^l2(s) ],
+            Q1 = diag(k1 l1 |rho|^(l1-1)),  Q2 = diag(k2 l2 |rho|^(l2-1)),
+
+        ``sigma`` and ``ff`` from :meth:`errors` (guided: ``sigma_e`` and the reference's
+        acceleration; unguided: ``sigma`` and 0). The law uses the nominal model only (mass,
+        inertia scaled by the mismatch factors) and never reads the disturbance (C5: Eq. 18
+        cancels ``phi_d``, which Assumption 1 says is unknown); the reaching term is multiplied
+        by ``I_c`` so that Eq. 17 holds per component (C5); the inertia is applied once (C4).
+
+        Saturation-aware, per axis the feed-forward part ``b = -a_nom - (Q1 + Q2) G sigma + ff``
+        of the commanded acceleration is served first and the reaching term is clipped to what
+        is left of the limit, ``|r_i| <= max(A_i - |b_i|, 0)`` with
+        ``A = [torque_limit / J_ii; force_limit / m]`` of the nominal model, so that saturation
+        cuts the convergence rate, never the cancellation of the drift and of the reference's
+        acceleration.
+
         Returns ``(force (N), torque (N m), s)``: the saturated control (chaser body frame)
         and the sliding variable of Eq. 16 at this measurement.
         """
@@ -299,6 +294,10 @@ class FixedTimeSMC(Controller):
         rho, sigma, ff = self.errors(meas, params, plan)
         s = sliding_surface(rho, sigma, g)
         eps = params.q1_epsilon
+        # Q1 + Q2 with |rho_i|^(l-1) -> (rho_i^2 + eps^2)^((l-1)/2) (C7): Q1 is singular at
+        # rho_i = 0 for l1 < 1. For Q2 this only adds k2 l2 eps^(l2-1) at rho_i = 0 (7.5e-3 at
+        # the defaults) and keeps its gradient in l2 finite. It changes only the feed-forward
+        # of d/dt sig^l(rho) inside |rho_i| < eps; the surface itself is exact.
         q = g.k1 * g.l1 * _smooth_abs_pow(rho, g.l1 - 1.0, eps) + g.k2 * g.l2 * _smooth_abs_pow(
             rho, g.l2 - 1.0, eps
         )
@@ -307,6 +306,8 @@ class FixedTimeSMC(Controller):
         base = -a - q * rho_dot + ff
         r = reaching_law(s, ks1, ks2, g.l1, g.l2)
         body = params.model.chaser
+        # Saturated reaching in the spirit of e.g. Zhuang & Song, ISA Trans. 2023,
+        # doi:10.1016/j.isatra.2023.04.013; the fixed-time bound no longer holds (C17).
         if self.saturation_aware:
             lim = jnp.concatenate(
                 [

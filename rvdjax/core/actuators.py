@@ -1,38 +1,14 @@
 """Actuators: what turns the controller's commanded wrench into the wrench on the chaser.
 
-Between the controller's command ``(F_cmd, M_cmd)`` (N, N m, chaser body frame) and the
-plant sits :class:`Actuators` (equations.md C16):
-
-* **Thrusters** (force). Per-axis limit ``|F_i| <= force_max`` (hard ``clip``, or the smooth
-  :func:`soft_clip` for gradients); optionally on/off pulse-width modulation at the control
-  rate (:func:`pulse_width`): axis ``i`` fires at full thrust for
-  ``tau_i = |J_i| / force_max`` where ``J_i = F_i dt + r_i`` is the impulse asked for, the
-  command plus the residual ``r_i`` that earlier pulses did not deliver; no pulse is shorter
-  than the minimum impulse bit allows (``t_min = min_impulse_bit / force_max``: pulses under
-  ``t_min / 2`` are dropped, those in ``[t_min/2, t_min)`` stretched to ``t_min``) or longer
-  than the period, and ``r_i <- J_i - delivered_i``. So the impulse delivered up to any
-  period is the commanded one to within one minimum impulse bit (half of one while the
-  command is within the limit), and a small steady command is delivered as an occasional
-  pulse instead of never (a first-order sigma-delta modulator, the discrete analogue of a
-  pulse-width pulse-frequency modulator). The plant integrates the impulse-equivalent force
-  ``delivered_i / dt`` over the period (the pulse's position inside a 0.1 s period is below
-  what the closed loop resolves). The thrust
-  is then misaligned and scaled: ``F = thrust_scale R_mis F``. Propellant flows at
-  ``sum_i |F_i| / v_e`` (one thruster per axis direction, ``v_e = Isp g0``; the chaser's
-  mass is not decreased, a few hundred grams at most against 100 kg).
-* **Torque** from thrusters (``wheels = False``, the paper: an external body torque with a
-  per-axis limit) or from **reaction wheels** (``wheels = True``): per-axis torque limit
-  ``torque_max`` and momentum capacity ``wheel_capacity``. The wheels' momentum ``h_w``
-  (N m s, body frame) is part of the simulated state; the torque they exert on the body is
-  ``M = -dh_w/dt``, held over the period, limited so that ``|h_w,i| <= wheel_capacity``
-  (:func:`wheel_torque`: a full wheel gives no torque in the direction that would overfill
-  it), and the body also feels the gyroscopic torque ``-w_c x h_w`` of the spinning wheels.
-
-Every function is pure, jittable, vmappable and keeps its input's dtype. The hard models are
-what a simulation uses; ``smooth = True`` replaces the force and torque ``clip`` by
-:func:`soft_clip` (within 0.05 % of the identity up to half the limit, never beyond it) so
-that tuning gradients see the saturation; it excludes pulse-width modulation (whose
-quantisation has no useful gradient).
+Between the controller's command ``(F_cmd, M_cmd)`` (N, N m, chaser body frame) and the plant
+sits :class:`Actuators` (equations.md C16): thrusters with a per-axis force limit, optional
+on/off pulse-width modulation at the control rate (:func:`pulse_width`), misalignment, scale
+and propellant flow (:func:`thrust`); torque from thrusters (``wheels = False``, the paper: an
+external body torque with a per-axis limit) or from reaction wheels with a momentum capacity
+(:func:`wheel_torque`). Every function is pure, jittable, vmappable and keeps its input's
+dtype. The hard models are what a simulation uses; ``smooth = True`` replaces the force and
+torque ``clip`` by :func:`soft_clip` so that tuning gradients see the saturation; it excludes
+pulse-width modulation (whose quantisation has no useful gradient).
 """
 
 from __future__ import annotations
@@ -82,9 +58,23 @@ def pulse_width(
     min_impulse_bit: Real[ArrayLike, ""],
     dt: Real[ArrayLike, ""],
 ) -> tuple[Float[Array, "3"], Float[Array, "3"]]:
-    """``(impulse-equivalent force (N), new residual (N s))`` of on/off thrusters (module doc)
-    for a command ``f`` ``[3]`` within ``force_max`` (N) and the undelivered impulse
-    ``residual`` (N s), with minimum impulse bit (N s) and period ``dt`` (s)."""
+    """``(impulse-equivalent force (N), new residual (N s))`` of on/off thrusters for a
+    command ``f`` ``[3]`` within ``force_max`` (N) and the undelivered impulse ``residual``
+    (N s), with minimum impulse bit (N s) and period ``dt`` (s).
+
+    Axis ``i`` fires at full thrust for ``tau_i = |J_i| / force_max`` where
+    ``J_i = f_i dt + r_i`` is the impulse asked for, the command plus the residual ``r_i``
+    that earlier pulses did not deliver; no pulse is shorter than the minimum impulse bit
+    allows (``t_min = min_impulse_bit / force_max``: pulses under ``t_min / 2`` are dropped,
+    those in ``[t_min/2, t_min)`` stretched to ``t_min``) or longer than the period, and
+    ``r_i <- J_i - delivered_i``. So the impulse delivered up to any period is the commanded
+    one to within one minimum impulse bit (half of one while the command is within the
+    limit), and a small steady command is delivered as an occasional pulse instead of never
+    (a first-order sigma-delta modulator, the discrete analogue of a pulse-width
+    pulse-frequency modulator). The plant integrates the impulse-equivalent force
+    ``delivered_i / dt`` over the period (the pulse's position inside a 0.1 s period is below
+    what the closed loop resolves).
+    """
     want = jnp.asarray(f) * dt + residual  # impulse asked for (N s)
     on = jnp.clip(jnp.abs(want) / force_max, 0.0, dt)  # on-time (s)
     t_min = min_impulse_bit / force_max
@@ -94,7 +84,7 @@ def pulse_width(
 
 
 class Actuators(eqx.Module):
-    """Thrusters and torque actuators (module doc). Limits per axis; ``inf``: none.
+    """Thrusters and torque actuators (equations.md C16). Limits per axis; ``inf``: none.
 
     ``force_max`` (N), ``torque_max`` (N m), ``wheel_capacity`` (N m s), ``min_impulse_bit``
     (N s, with ``pwm``), ``exhaust_velocity`` ``v_e = Isp g0`` (m/s), ``thrust_rotation``
@@ -121,11 +111,18 @@ def thrust(
     dt: Real[ArrayLike, ""],
 ) -> tuple[Float[Array, "3"], Float[Array, ""], Float[Array, "3"]]:
     """``(force applied (N, body frame), propellant mass flow (kg/s), new residual (N s))``
-    over one period (the residual is the pulse modulator's, zero without ``pwm``)."""
+    over one period (the residual is the pulse modulator's, zero without ``pwm``).
+
+    Per-axis limit ``|F_i| <= force_max`` (hard ``clip``, or :func:`soft_clip` with
+    ``smooth``), then :func:`pulse_width` with ``pwm``; the thrust is then misaligned and
+    scaled, ``F = thrust_scale R_mis F``. Propellant flows at ``sum_i |F_i| / v_e`` (one
+    thruster per axis direction, ``v_e = Isp g0``).
+    """
     f = saturate(f_cmd, act.force_max, act.smooth)
     if act.pwm:
         f, residual = pulse_width(f, residual, act.force_max, act.min_impulse_bit, dt)
     f = act.thrust_scale * f
+    # the chaser's mass is not decreased: a few hundred grams at most against 100 kg
     mdot = jnp.sum(jnp.abs(f)) / act.exhaust_velocity
     return act.thrust_rotation @ f, mdot, residual
 
@@ -143,8 +140,10 @@ def wheel_torque(
     Thrusters (``wheels = False``): the saturated command, no gyroscopic torque, the
     momentum unchanged. Wheels: the command saturated at ``torque_max`` and then at what
     keeps ``|h_w,i| <= wheel_capacity`` after ``h_w <- h_w - M dt``; the gyroscopic torque
-    ``-omega_c x h_w`` (``omega_c``: the chaser's inertial body rate at the start of the
-    period, rad/s).
+    ``-omega_c x h_w`` of the spinning wheels (``omega_c``: the chaser's inertial body rate
+    at the start of the period, rad/s). The wheels' momentum ``h_w`` (N m s, body frame) is
+    part of the simulated state; the torque they exert on the body is ``M = -dh_w/dt``, held
+    over the period, so a full wheel gives no torque in the direction that would overfill it.
     """
     m = saturate(m_cmd, act.torque_max, act.smooth)
     if not act.wheels:

@@ -1,34 +1,16 @@
 """Coupled rigid-body dynamics of target and chaser on SE(3), in a float32-safe relative form.
 
-State. The target is carried in absolute coordinates (``TargetState``: ECI position and
-velocity, attitude ``R_t`` (body -> ECI), body rate ``w_t``). The chaser is carried relative
-to the target (``RelativeState``): the relative configuration ``h = C_t^-1 C_c = (R_h, p_h)``
-(equations.md C2; ``p_h`` is the chaser's position in the target frame) and the relative twist
-``sigma = xi_c - Ad_{h^-1} xi_t`` (C3, chaser body frame, rotation first). Nothing here
-subtracts two absolute ECI positions or velocities: at 26 000 km and 7 km/s float32 would
-lose metres and mm/s.
-
-Equations. Eq. 6 / 10 corrected (equations.md C1: ``J w_dot = (J w) x w + M``) give the absolute
-motion of each body. The relative acceleration of the corrected Eq. 15 (equations.md C4)::
-
-    I_c sigma_dot = ad_{xi_c}^T I_c xi_c + phi_c + phi_g + phi_d
-                    + I_c (ad_sigma Ad_{h^-1} xi_t - Ad_{h^-1} xi_t_dot)
-
-contains terms of order |v| |w| ~ 10 m/s^2 that cancel to the micro-g level. We evaluate the
-algebraically identical cancellation-free form (derived from ``sigma_w = w_c - R_h^T w_t``,
-``sigma_v = R_h^T u`` with ``u = dp_h/dt`` the relative velocity seen in the target frame)::
-
-    sigma_w_dot = w_c_dot + sigma_w x (R_h^T w_t) - R_h^T w_t_dot
-    sigma_v_dot = -sigma_w x sigma_v + R_h^T p_h_ddot
-    p_h_ddot    = R_t^T dg - 2 w_t x u - w_t_dot x p_h - w_t x (w_t x p_h)
-                  + R_h F_c / m_c - F_dt / m_t,
-
-where ``dg = g(r_c) - g(r_t)`` is the differential gravity (Battin's f(q), no cancellation)
-and ``F_c`` is every non-gravitational force on the chaser (control and disturbance) in its
-body frame. ``tests/core/test_dynamics.py`` checks the identity against the Eq. 15 form (C4)
-in float64.
-
-Wrenches are rotation first, ``phi = [torque (N m); force (N)]`` in the body frame.
+The target is carried in absolute coordinates (:class:`TargetState`: ECI position and
+velocity, attitude ``R_t`` (body -> ECI), body rate ``w_t``), the chaser relative to it
+(:class:`RelativeState`): the relative configuration ``h = C_t^-1 C_c = (R_h, p_h)``
+(equations.md C2; ``p_h`` is the chaser's position in the target frame) and the relative
+twist ``sigma = xi_c - Ad_{h^-1} xi_t`` (C3, chaser body frame, rotation first). Nothing here
+subtracts two absolute ECI positions or velocities: at 26 000 km and 7 km/s float32 would lose
+metres and mm/s. Eq. 6 / 10 corrected (C1: ``J w_dot = (J w) x w + M``) give the absolute
+motion of each body (:func:`target_derivatives`); the relative acceleration of the corrected
+Eq. 15 (C4) is evaluated in an algebraically identical, cancellation-free form
+(:func:`relative_acceleration`). Wrenches are rotation first, ``phi = [torque (N m); force
+(N)]`` in the body frame.
 """
 
 from __future__ import annotations
@@ -197,6 +179,26 @@ def relative_acceleration(
     target_force: Float[Array, "3"] | None = None,
 ) -> Float[Array, "6"]:
     """``sigma_dot`` of the corrected Eq. 15 (equations.md C4) in cancellation-free form.
+
+    The corrected Eq. 15::
+
+        I_c sigma_dot = ad_{xi_c}^T I_c xi_c + phi_c + phi_g + phi_d
+                        + I_c (ad_sigma Ad_{h^-1} xi_t - Ad_{h^-1} xi_t_dot)
+
+    contains terms of order ``|v| |w| ~ 10 m/s^2`` that cancel to the micro-g level. This
+    evaluates the algebraically identical cancellation-free form (derived from
+    ``sigma_w = w_c - R_h^T w_t``, ``sigma_v = R_h^T u`` with ``u = dp_h/dt`` the relative
+    velocity seen in the target frame)::
+
+        sigma_w_dot = w_c_dot + sigma_w x (R_h^T w_t) - R_h^T w_t_dot
+        sigma_v_dot = -sigma_w x sigma_v + R_h^T p_h_ddot
+        p_h_ddot    = R_t^T dg - 2 w_t x u - w_t_dot x p_h - w_t x (w_t x p_h)
+                      + R_h F_c / m_c - F_dt / m_t,
+
+    where ``dg = g(r_c) - g(r_t)`` is the differential gravity (Battin's f(q), no
+    cancellation) and ``F_c`` is every non-gravitational force on the chaser (control and
+    disturbance) in its body frame. ``tests/core/test_dynamics.py`` checks the identity
+    against the Eq. 15 form (C4) in float64.
 
     Args:
         target, target_omega_dot: the target's state and angular acceleration (rad/s^2).

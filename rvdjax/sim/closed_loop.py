@@ -1,33 +1,14 @@
 """The closed loop: measurement -> controller -> actuators -> zero-order hold -> plant, in one
 ``lax.scan``.
 
-Two control modes:
-
-* ``"sampled"`` (default, what flight software does): at each control period ``dt`` the
-  controller sees a (noisy) measurement and its force and torque are held constant while
-  the plant is integrated over the period by ``substeps`` steps of a diffrax solver on the
-  group (``rvdjax.core.integrate.group_step``).
-* ``"continuous"`` (what the paper's stability proof assumes): the control law is evaluated
-  inside the vector field at every solver stage. The measurement noise drawn for the period
-  is held over it; controller state is advanced once per period.
-
-Measurement model (equations.md C12): ``E_noisy = exp(hat(m + b)) E``, ``m ~ N(0, Sigma)`` in
-the tangent space (rotation first) with a constant bias ``b``, ``rho = log(E_noisy)``,
-``h_noisy = D E_noisy``; twist noise ``sigma_noisy = sigma + n``, ``n ~ N(0, Sigma_twist)``.
-Sample ``k`` draws its noise from ``fold_in(key, k)``, so a rollout is reproducible from its
-key alone. With a latency of ``L`` periods the controller at sample ``k`` gets the
-measurement of sample ``k - L`` (of sample 0 while ``k < L``).
-
-Actuators (``rvdjax.core.actuators``, equations.md C16): the command is saturated (and
-pulse-width modulated, misaligned, scaled) before it reaches the plant; the reaction wheels'
-momentum is carried through the scan beside the plant state and updated exactly for the
-held torque. What the trajectory records as ``force`` and ``torque`` is what the plant gets.
-
-The rollout is a pure function of a ``Simulation`` pytree and a key: ``jax.vmap`` over a
-batch of them (or of keys) gives Monte Carlo, ``jax.grad`` through it gives gain tuning.
-:func:`simulate_batch` is the same batch in structure-of-arrays form
-(``rvdjax.soa.batch_last``): the same values, faster for large batches on CPU,
-slower to compile.
+:func:`simulate` is one rollout, a pure function of a :class:`Simulation` pytree and a key:
+``jax.vmap`` over a batch of them (or of keys) gives Monte Carlo, ``jax.grad`` through it
+gives gain tuning; :func:`simulate_batch` is the same batch in structure-of-arrays form. The
+controller sees a noisy, possibly late measurement (:func:`measure`, equations.md C12); its
+command passes through the actuators (``rvdjax.core.actuators``, C16) and is held over the
+control period (``mode = "sampled"``, what flight software does) or the law is evaluated at
+every solver stage (``"continuous"``, what the paper's stability proof assumes). Sample ``k``
+draws its noise from ``fold_in(key, k)``, so a rollout is reproducible from its key alone.
 """
 
 from __future__ import annotations
@@ -90,7 +71,11 @@ TRAJECTORY_FIELDS = (
 
 class Noise(eqx.Module):
     """Tangent-space measurement noise: Cholesky-like factors ``L`` with ``L L^T = Sigma``,
-    the pose ``bias`` ``[6]`` (applied when ``biased``) and the ``latency`` (periods)."""
+    the pose ``bias`` ``[6]`` (applied when ``biased``) and the ``latency`` (periods).
+
+    With a latency of ``L`` periods the controller at sample ``k`` gets the measurement of
+    sample ``k - L`` (of sample 0 while ``k < L``).
+    """
 
     pose_factor: Float[Array, "6 6"]
     twist_factor: Float[Array, "6 6"]
@@ -104,7 +89,12 @@ class Noise(eqx.Module):
 def measure(
     x: PlantState, D: Float[Array, "4 4"], noise: Noise, key: Key[Array, ""], t: Float[Array, ""]
 ) -> Measurement:
-    """The controller's view of the true state ``x`` at time ``t`` (equations.md C12)."""
+    """The controller's view of the true state ``x`` at time ``t`` (equations.md C12).
+
+    ``E_noisy = exp(hat(m + b)) E``, ``m ~ N(0, Sigma)`` in the tangent space (rotation
+    first) with a constant bias ``b``, ``rho = log(E_noisy)``, ``h_noisy = D E_noisy``; twist
+    noise ``sigma_noisy = sigma + n``, ``n ~ N(0, Sigma_twist)``.
+    """
     dtype = x.rel.sigma.dtype
     k_pose, k_twist = jax.random.split(key)
     RE, pE = configuration_error(x.rel, D)
@@ -136,7 +126,13 @@ class Simulation(eqx.Module):
             as chattering (the fixed-time reaching bound of the configured gains).
         n_steps: number of control periods; ``save_every``: record every k-th sample
             (``n_steps`` is a multiple of it); ``substeps``: solver steps per period;
-        solver: diffrax solver; mode: ``"sampled"`` or ``"continuous"``.
+        solver: diffrax solver; mode: ``"sampled"`` or ``"continuous"``. Sampled: at each
+            control period ``dt`` the controller sees a (noisy) measurement and its force and
+            torque are held constant while the plant is integrated over the period by
+            ``substeps`` steps of the solver on the group
+            (``rvdjax.core.integrate.group_step``). Continuous: the control law is evaluated
+            inside the vector field at every solver stage; the measurement noise drawn for
+            the period is held over it, and the controller state advances once per period.
         checkpoint: rematerialise under reverse-mode AD (``jax.checkpoint`` on the
             per-sample step and on each block of ``save_every`` samples): a gradient stores
             one carry per block plus one per sample of the block being differentiated,
@@ -268,7 +264,13 @@ def _true_measurement(x: PlantState, rho, t) -> Measurement:
 
 
 def simulate(sim: Simulation, key: Key[Array, ""]) -> Trajectory:
-    """Run one closed-loop rollout. Pure and jittable; ``vmap`` it over a batch."""
+    """Run one closed-loop rollout. Pure and jittable; ``vmap`` it over a batch.
+
+    The command is saturated (and pulse-width modulated, misaligned, scaled) before it
+    reaches the plant; the reaction wheels' momentum is carried through the scan beside the
+    plant state and updated exactly for the held torque. What the trajectory records as
+    ``force`` and ``torque`` is what the plant gets.
+    """
     dtype = sim.x0.rel.sigma.dtype
     cstate0 = sim.controller.init(sim.params, dtype)
     zero = jnp.zeros((), dtype)
@@ -357,9 +359,9 @@ def simulate_batch(sim: Simulation, keys: Key[Array, " B"], in_axes=(None, 0)) -
     one ``[B]`` array per component (``rvdjax.soa.batch_last``), so the step is
     elementwise vector code across the batch instead of ``B`` small matrix products. Same
     values as ``jax.vmap`` (float64 to ~1e-15 relative), differentiable (``jax.grad``
-    through it keeps the checkpointing and the gradient-safe rules). On the 2-core test CPU,
-    float32, 2 devices, batch 4096: ~2.5x the rollouts/s of ``jax.vmap``, for ~1.5x its compile
-    time (``docs/performance.md``): worth it for large sweeps, not for a handful of rollouts.
+    through it keeps the checkpointing and the gradient-safe rules). Faster for large batches
+    on CPU, slower to compile (measured in ``docs/performance.md``, "Structure of arrays"):
+    worth it for large sweeps, not for a handful of rollouts.
 
     Args:
         sim: the simulation (shared when its ``in_axes`` entry is ``None``).

@@ -4,32 +4,11 @@ The section becomes a :class:`Dispersion` pytree once (``rvdjax.sim.build.disper
 magnitudes are arrays, so a sweep that changes only them reuses the compiled rollout; only
 the pose distribution's kind and what is recorded are static. Monte Carlo, tuning and the
 dispersed comparison all go through :func:`dispersed_rollout`, so rollout ``i`` of a seed is
-the same rollout in each of them.
-
-Randomness. Rollout ``i`` draws everything from ``key_i = fold_in(key(seed), i)``
-(:func:`rollout_key`) alone::
-
-    k_init, k_mismatch, k_disturbance, k_noise = split(key_i, 4)
-    k_pose, k_twist = split(k_init);  k_mass, k_inertia = split(k_mismatch)
-    k_scale, k_phase, k_random = split(k_disturbance, 3)
-
-(``k_noise`` is the key of ``closed_loop.simulate``), so a rollout's result does not depend on
-the chunk size, the number of devices or processes, or on which other rollouts run.
-
-Dispersions: ``h_0 = h_nom exp(hat(xi))`` (a right, chaser-body-frame perturbation;
-``xi = [rotation (rad); translation (m)]`` Gaussian ``L n`` with ``L L^T`` the pose covariance,
-or uniform in ``+-pose_half_width``); ``sigma_0 = sigma_nom + n``, ``n ~ N(0,
-diag(twist_std^2))``; the controller's nominal chaser is the true chaser with mass and
-inertia times ``mismatch.*_factor * U(1 - spread, 1 + spread)``
-(``Controller.with_nominal_chaser``); the disturbance amplitude is multiplied by
-``U(disturbance_scale)``, ``U(disturbance_phase)`` is added to its phase and the ``random``
-kind gets its own key.
-
-Antithetic rollouts (``sign = -1``, for variance reduction in tuning): the mirror of rollout
-``i`` uses the same keys with every Gaussian draw negated (``pose_xi``, ``twist`` and the
-measurement noise, through the noise factors ``-L``) and every uniform draw reflected about
-the middle of its range (``lo + hi - u``; for the uniform pose, ``-xi``). The ``random``
-disturbance's own draws are shared, not mirrored. ``sign = +1`` is rollout ``i`` exactly.
+the same rollout in each of them. Rollout ``i`` draws everything from
+``fold_in(key(seed), i)`` alone (:func:`rollout_key`; the key schedule is in
+docs/reproducibility.md), so its result does not depend on the chunk size, the number of
+devices or processes, or on which other rollouts run. :func:`draws` says what is drawn,
+:func:`disperse` how it is applied; ``sign = -1`` gives a rollout's antithetic mirror.
 """
 
 from __future__ import annotations
@@ -52,7 +31,7 @@ POSE_KINDS = ("none", "gaussian", "uniform")
 
 
 class Dispersion(eqx.Module):
-    """The ``[dispersion]`` section (with ``[mismatch]``'s factors) as arrays (module doc).
+    """The ``[dispersion]`` section (with ``[mismatch]``'s factors) as arrays.
 
     ``pose_factor`` ``[6, 6]`` (``L``, rad and m), ``pose_half_width`` ``[6]``, ``twist_std``
     ``[6]`` (rad/s, m/s); ``mass_range``, ``inertia_range`` ``[2]``: the bounds of the
@@ -83,13 +62,20 @@ def rollout_key(seed: int, index) -> Any:
 
 def draws(d: Dispersion, key, sign=1.0) -> dict:
     """The dispersion draws of the rollout with key ``key`` (``sign = -1``: its antithetic
-    mirror, module doc). Pure; key schedule in the module doc.
+    mirror). Pure; the key schedule (docs/reproducibility.md) is the ``split`` calls below.
 
     ``pose_xi`` [6] (rad, m; 0 for ``pose = "none"``), ``twist`` [6] (added to sigma; exactly
     0 on the axes of zero ``twist_std``), ``mass_factor`` and ``inertia_factor`` (nominal /
     true, mismatch factors included), ``disturbance_scale``, ``disturbance_phase``,
     ``disturbance_key``, ``noise_key`` (the key of ``closed_loop.simulate``) and
     ``noise_sign`` (+-1, the measurement noise's).
+
+    Antithetic rollouts (``sign = -1``, for variance reduction in tuning): the mirror of
+    rollout ``i`` uses the same keys with every Gaussian draw negated (``pose_xi``, ``twist``
+    and the measurement noise, through the noise factors ``-L``) and every uniform draw
+    reflected about the middle of its range (``lo + hi - u``; for the uniform pose, ``-xi``).
+    The ``random`` disturbance's own draws are shared, not mirrored. ``sign = +1`` is rollout
+    ``i`` exactly.
     """
     dtype = d.twist_std.dtype
     mirror = jnp.asarray(sign, dtype) < 0
@@ -127,7 +113,15 @@ def draws(d: Dispersion, key, sign=1.0) -> dict:
 
 
 def disperse(sim: closed_loop.Simulation, dr: dict, d: Dispersion) -> closed_loop.Simulation:
-    """The nominal ``sim`` with the draws ``dr`` of :func:`draws` applied (module doc).
+    """The nominal ``sim`` with the draws ``dr`` of :func:`draws` applied.
+
+    ``h_0 = h_nom exp(hat(xi))`` (a right, chaser-body-frame perturbation; ``xi = [rotation
+    (rad); translation (m)]`` Gaussian ``L n`` with ``L L^T`` the pose covariance, or uniform
+    in ``+-pose_half_width``); ``sigma_0 = sigma_nom + n``, ``n ~ N(0, diag(twist_std^2))``;
+    the controller's nominal chaser is the true chaser with mass and inertia times
+    ``mismatch.*_factor * U(1 - spread, 1 + spread)``; the disturbance amplitude is multiplied
+    by ``U(disturbance_scale)``, ``U(disturbance_phase)`` is added to its phase and the
+    ``random`` kind gets its own key.
 
     ``sim.params`` are the controller's nominal parameters; its model of the chaser becomes
     the true chaser scaled by the drawn factors (``Controller.with_nominal_chaser``). With
@@ -172,7 +166,7 @@ def dispersed_rollout(
 ) -> tuple[closed_loop.Trajectory, dict]:
     """``(trajectory, draws)`` of rollout ``index`` of ``base_key = key(seed)``: the draws of
     ``fold_in(base_key, index)``, applied to ``sim`` (:func:`disperse`) and simulated with the
-    drawn noise key. ``sign = -1``: the rollout's antithetic mirror (module doc). Pure;
+    drawn noise key. ``sign = -1``: the rollout's antithetic mirror (:func:`draws`). Pure;
     ``vmap`` it over ``index`` (and ``sign``)."""
     dr = draws(d, jax.random.fold_in(base_key, index), sign)
     return closed_loop.simulate(disperse(sim, dr, d), dr["noise_key"]), dr

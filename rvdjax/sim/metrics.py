@@ -1,29 +1,16 @@
 """Scalar performance metrics of a closed-loop rollout (pure ``jax.numpy``).
 
-Everything here is jittable and vmappable: ``jax.vmap(metrics)(batch)`` maps over a batch
-of ``Trajectory`` (pass thresholds with ``functools.partial``, since ``jax.vmap`` also maps
-keyword arguments). Results have the trajectory's float dtype (``finite`` is a bool).
-
-Conventions (see ``rvdjax.sim.closed_loop.Trajectory``): record ``k`` is the state at the sample
-time ``t_k`` *before* the control period ``[t_k, t_k + dt]``; the trajectory's ``final``
-state is the one at the end of the horizon. Settling times also use that final state, at
-``t_end = t[-1] + (t[-1] - t[-2])`` (exact for any ``save_every``), so a rollout whose final
-error is above threshold never counts as settled.
-
-Times are sample times: a settling or reach time is the first *recorded* time satisfying
-the condition (resolution ``save_every * dt``), not an interpolated crossing.
-
-Capture and safety (:class:`Criteria`, from ``[criteria]`` and ``[guidance]``): the
-``docking_time`` is the first recorded time from which, for ``capture_dwell`` seconds, the
-port error is below ``dock_position``, the attitude error below ``dock_attitude``, the port's
-closing and lateral speed (along and across the docking axis, target frame) below
-``capture_speed`` and the relative rate ``|sigma_w|`` below ``capture_rate``; ``inf`` if that
-never happens within the horizon. The corridor is the cone of half-angle
-``corridor_half_angle`` about the docking axis with its apex at the target port; a record is
-a corridor violation when the chaser's port is inside the keep-out sphere (radius
-``keep_out_radius`` about the target's centre), outside the cone and not already within
-``dock_position`` of the port. ``keep_out_clearance`` is the least distance from the sphere of
-the port's records outside the cone (negative: inside; ``inf``: never outside the cone).
+Everything here is jittable and vmappable (:func:`metrics`; results have the trajectory's
+float dtype, ``finite`` is a bool), and this is the one definition of ``settling_time`` and
+``reach_time`` that every study uses. Conventions (``rvdjax.sim.closed_loop.Trajectory``):
+record ``k`` is the state at the sample time ``t_k`` *before* the control period
+``[t_k, t_k + dt]``; the trajectory's ``final`` state is the one at the end of the horizon.
+Settling times also use that final state, at ``t_end = t[-1] + (t[-1] - t[-2])`` (exact for
+any ``save_every``), so a rollout whose final error is above threshold never counts as
+settled. Times are sample times: a settling or reach time is the first *recorded* time
+satisfying the condition (resolution ``save_every * dt``), not an interpolated crossing.
+Capture and safety (docking, the approach corridor, the keep-out sphere) are judged by
+:class:`Criteria`.
 """
 
 from __future__ import annotations
@@ -56,7 +43,20 @@ class Criteria(eqx.Module):
     ``dock_position`` (m), ``dock_attitude`` (rad), ``capture_speed`` (m/s),
     ``capture_rate`` (rad/s), ``capture_dwell`` (s); geometry, target frame: ``axis`` ``[3]``
     (unit docking axis), ``target_port`` ``[3]`` (m), ``keep_out_radius`` (m),
-    ``corridor_cos`` (cosine of the corridor's half-angle).
+    ``corridor_cos`` (cosine of the corridor's half-angle). From ``[criteria]`` and
+    ``[guidance]``.
+
+    The ``docking_time`` is the first recorded time from which, for ``capture_dwell``
+    seconds, the port error is below ``dock_position``, the attitude error below
+    ``dock_attitude``, the port's closing and lateral speed (along and across the docking
+    axis, target frame) below ``capture_speed`` and the relative rate ``|sigma_w|`` below
+    ``capture_rate``; ``inf`` if that never happens within the horizon. The corridor is the
+    cone of half-angle ``corridor_half_angle`` about the docking axis with its apex at the
+    target port; a record is a corridor violation when the chaser's port is inside the
+    keep-out sphere (radius ``keep_out_radius`` about the target's centre), outside the cone
+    and not already within ``dock_position`` of the port. ``keep_out_clearance`` is the least
+    distance from the sphere of the port's records outside the cone (negative: inside;
+    ``inf``: never outside the cone).
     """
 
     settle_position: Float[Array, ""]
@@ -98,8 +98,8 @@ class Metrics(NamedTuple):
         max_torque: peak Euclidean norm of the recorded control torque (N m).
         max_wheel_momentum: peak of any one component of the wheel momentum (N m s).
         propellant: propellant used (kg).
-        docking_time: capture time (s; ``inf``: not captured), module doc.
-        corridor_violation_time: time in violation of the corridor (s), module doc.
+        docking_time: capture time (s; ``inf``: not captured), :class:`Criteria`.
+        corridor_violation_time: time in violation of the corridor (s), :class:`Criteria`.
         keep_out_clearance: least clearance of the keep-out sphere outside the corridor (m).
         finite: every array of the trajectory (records, final state, integrals) is finite.
     """
@@ -231,7 +231,7 @@ def docking_time(
 
 
 def _capture_and_corridor(traj, c: Criteria):
-    """``(docking_time, corridor_violation_time, keep_out_clearance)`` (module doc)."""
+    """``(docking_time, corridor_violation_time, keep_out_clearance)`` (:class:`Criteria`)."""
     t = jnp.asarray(traj.t)
     d = traj.rel_position  # port error: the port relative to the target port
     pos = safe_norm(d)
@@ -270,6 +270,9 @@ def _all_finite(tree) -> jax.Array:
 
 def metrics(traj, crit: Criteria, *, reach_band, reach_time_bound=None) -> Metrics:
     """Scalar metrics of a ``Trajectory`` (see :class:`Metrics` for each field and its unit).
+
+    ``jax.vmap(metrics)(batch)`` maps over a batch of ``Trajectory``; pass the thresholds with
+    ``functools.partial``, since ``jax.vmap`` also maps keyword arguments.
 
     Args:
         traj: an ``rvdjax.sim.closed_loop.Trajectory`` (one rollout; ``vmap`` for a batch).

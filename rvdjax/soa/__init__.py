@@ -2,31 +2,13 @@
 
 Why: ``jax.vmap`` puts the batch axis first, so every small product of the closed loop is a
 strided loop over 3x3 blocks, which XLA's CPU backend does not vectorise. :func:`batch_last`
-traces the single-rollout function to a jaxpr and evaluates it on batched values held
-**split** (at most :data:`SPLIT_SIZE` elements: one ``[B]`` array per scalar component;
-slices, reshapes and transposes are bookkeeping at trace time, a 3x3 product its 27
-multiply-adds) or **packed** (larger values, the batch axis last): one implementation of
-the physics, the step one stream of elementwise vector code (``docs/performance.md``).
-
-Native rules, keyed by the primitive objects of the installed JAX (``registry``):
-
-* elementwise primitives (``registry.ELEMENTWISE``), and the rules other layers register
-  for ``[B]`` entries (:func:`register_rule`: ``rvdjax.core.numerics`` puts ``sincos`` in
-  for ``sin`` and ``cos``);
-* ``broadcast_in_dim reshape slice squeeze transpose concatenate stack rev``;
-  ``dynamic_slice``, ``dynamic_update_slice`` at unbatched indices;
-* ``dot_general`` (small: multiply-adds, at most :data:`SMALL_DOT` products; else packed),
-  reductions and cumulative primitives over leading axes, ``argmax``, ``argmin``;
-* ``jit`` (inlined), ``scan``, ``cond`` on an unbatched index, ``remat2``
-  (``jax.checkpoint``), ``custom_jvp_call`` (its derivative rule through ``jax.vmap``):
-  bodies interpreted, so ``jax.grad`` keeps the rematerialisation and the custom rules.
-
-Any other primitive (random bits, gathers, ``while``, ``custom_vjp_call``, a ``cond`` on a
-batched index) goes through ``jax.vmap`` of it on packed values: correct, at the price of
-the packing; each such equation is counted (:func:`fallbacks`) and logged (debug, logger
-``rvdjax.soa``). Values are ``jax.vmap``'s to rounding (a contracted or reduced sum may
-round in another order; ``sincos`` is within an ulp of ``sin``, ``cos``). ``in_axes``
-takes ``0`` or ``None`` per leaf; every output is batched along axis 0.
+traces the single-rollout function to a jaxpr and evaluates it on batched values held split
+(one ``[B]`` array per scalar component) or packed (the batch axis last): one implementation
+of the physics, the step one stream of elementwise vector code. Native rules are keyed by the
+primitive objects of the installed JAX (``registry``; other layers add theirs with
+:func:`register_rule`); any other primitive goes through ``jax.vmap`` of it, counted by
+:func:`fallbacks`. What is supported and what it gains: ``docs/performance.md``, "Structure
+of arrays".
 """
 
 from __future__ import annotations
@@ -59,7 +41,29 @@ ENGINES = ("vmap", "batch_last")
 
 
 def batch_last(fun: Callable, in_axes: Any = 0) -> Callable:
-    """``jax.vmap(fun, in_axes)`` evaluated in structure-of-arrays form (module docstring).
+    """``jax.vmap(fun, in_axes)`` evaluated in structure-of-arrays form.
+
+    Batched values are held **split** (at most :data:`SPLIT_SIZE` elements: one ``[B]`` array
+    per scalar component; slices, reshapes and transposes are bookkeeping at trace time, a
+    3x3 product its 27 multiply-adds) or **packed** (larger values, the batch axis last).
+    Native rules:
+
+    * elementwise primitives (``registry.ELEMENTWISE``), and the rules other layers register
+      for ``[B]`` entries (:func:`register_rule`: ``rvdjax.core.numerics`` puts ``sincos`` in
+      for ``sin`` and ``cos``);
+    * ``broadcast_in_dim reshape slice squeeze transpose concatenate stack rev``;
+      ``dynamic_slice``, ``dynamic_update_slice`` at unbatched indices;
+    * ``dot_general`` (small: multiply-adds, at most :data:`SMALL_DOT` products; else packed),
+      reductions and cumulative primitives over leading axes, ``argmax``, ``argmin``;
+    * ``jit`` (inlined), ``scan``, ``cond`` on an unbatched index, ``remat2``
+      (``jax.checkpoint``), ``custom_jvp_call`` (its derivative rule through ``jax.vmap``):
+      bodies interpreted, so ``jax.grad`` keeps the rematerialisation and the custom rules.
+
+    Any other primitive (random bits, gathers, ``while``, ``custom_vjp_call``, a ``cond`` on a
+    batched index) goes through ``jax.vmap`` of it on packed values: correct, at the price of
+    the packing; each such equation is counted (:func:`fallbacks`) and logged (debug, logger
+    ``rvdjax.soa``). Values are ``jax.vmap``'s to rounding (a contracted or reduced sum may
+    round in another order; ``sincos`` is within an ulp of ``sin``, ``cos``).
 
     Args:
         fun: a function of pytrees of arrays, traceable by ``jax.make_jaxpr`` for one

@@ -1,68 +1,14 @@
 """Fixed-time SMC vs NN-tuned SMC on the paper scenario: figures, Monte Carlo metrics, claims.
 
-``rvdjax compare [--quick | --full] --out DIR`` (or :func:`run`):
-
-1. trains the networks offline (``rvdjax.studies.nn_training``; default budget of the
-   ``[nn]`` section, small enough for a few minutes on 2 CPU cores; ``--full``: 64 rollouts
-   per scenario and 10 000 optimizer steps per network; ``--checkpoint FILE``: load instead);
-2. runs both controllers on the same ``n`` (default 100) measurement-noise realisations of the
-   scenario (the paper's experiment: one scenario, noise on; rollout ``i`` uses the key
-   ``fold_in(key(seed), i)`` for both controllers, so the comparison is paired), one
-   ``jit(vmap(simulate))`` call per controller; unless ``--no-ablation`` also the NN-SMC with
-   its online adaptation off (offline-trained gains only);
-3. writes into DIR: ``metrics.json`` (per-controller statistics with 95 % bootstrap confidence
-   intervals of the mean, paired NN-SMC - SMC differences, the claims check, the training
-   report, criteria, timings), the paper's figures side by side, (a) SMC and (b) NN-SMC, for
-   rollout 0 (``fig2_position.png``, ``fig3_attitude.png``, ``fig4_force.png``,
-   ``fig5_torque.png``, ``sliding_variable.png``) plus ``gains.png`` (the NN-SMC's reaching
-   gains), ``trajectory_smc.npz``, ``trajectory_nn_smc.npz``, ``nn_checkpoint.npz``,
-   ``config.toml``.
-
-Per-rollout metrics (:func:`comparison_metrics`; times are recorded sample times, settling
-times ``rvdjax.sim.metrics.settling_time``; the bands are the scenario's ``[criteria]``):
-
-* ``settling_time``: first time after which the port position error stays below
-  ``criteria.settle_position`` (m) *and* the attitude error below ``criteria.settle_attitude``
-  (rad), including the final state (``inf``: not settled at the end);
-* ``s_settling_time``: first time after which every ``|s_true_i|`` (the sliding variable of
-  the true state) stays below the reach band (``rvdjax.sim.criteria.reach_band``: with
-  ``criteria.reach_band = 0`` the noise floor of the SMC run started on the surface, the same
-  band for both controllers). This is a settling time of ``s``, not
-  ``rvdjax.sim.metrics.reach_time`` (the first entry of every ``|s_i|`` into the band);
-* steady-state error: ``final_position_error`` (m), ``final_attitude_error`` (rad) and their
-  RMS over the last quarter of the horizon (``ss_position_rms``, ``ss_attitude_rms``);
-* ``force_chattering`` (N/s), ``torque_chattering`` (N m/s): total variation of the force and
-  of the torque per second after the fixed-time reaching bound;
-* ``roughness`` (control smoothness, lower is smoother; dimensionless): after the reaching
-  bound, the mean over force and torque of ``sqrt(mean ||u_k+1 - u_k||^2) /
-  sqrt(mean ||u_k||^2)``: 0 for a constant control, ``sqrt(2)`` for white noise. It does not
-  reward using less control, which chattering does;
-* ``delta_v`` (m/s), ``torque_impulse`` (N m s), ``max_force`` (N), ``max_torque`` (N m).
-
-Claims (:func:`claims`), each with its numbers and a verdict from the 95 % CI of the paired
-mean difference NN-SMC - SMC (``reproduced`` if it excludes 0 in the paper's direction,
-``contradicted`` if it excludes 0 in the other, else ``not significant``; the relative size
-of the difference is reported beside it, ``negligible`` below 5 % of the SMC's mean):
-
-1. "s converges within 4 s with NN-SMC": share of NN-SMC rollouts with ``s_settling_time <=
-   4 s``; reproduced if its Wilson 95 % lower bound is at least 0.9;
-2. "conventional SMC chatters after reaching, NN-SMC less": ``force_chattering`` (the torque's
-   is reported beside it);
-3. "NN-SMC control is smoother": ``roughness``;
-4. "NN-SMC converges faster": ``settling_time`` (a rollout that never settles counts as the
-   end of the horizon in the paired difference; the counts are reported, and the verdict is
-   ``inconclusive`` when fewer than half of either controller's rollouts settle).
-
-The Monte Carlo above varies the measurement noise only, with a batch runner of its own
-(a sweep's stored rollouts hold no control history, which the smoothness metric needs).
-``--dispersed`` adds a sweep of both controllers through
-``rvdjax.studies.montecarlo.run_montecarlo`` (controllers ``"smc"`` and ``"nn_smc"``): the
-``[dispersion]`` draws of initial pose and twist, model mismatch and disturbance
-(``rvdjax.sim.dispersion``), identical per rollout index for both controllers; its
-statistics go to ``metrics.json["dispersed"]``.
-
-``--quick`` (tests): 5 s horizon, Euler steps, 4 hidden units, 2 + 1 rollouts per scenario,
-50 optimizer steps, 8 rollouts per controller; not for numbers.
+The paper's comparison (Sec. 4) repeated with statistics (``rvdjax compare``, or :func:`run`):
+the networks trained offline (``rvdjax.studies.nn_training``), both controllers on the same
+measurement-noise realisations of one scenario (paired: rollout ``i`` has the same key for
+both), per-rollout metrics (:func:`comparison_metrics`) with bootstrap confidence intervals,
+and the paper's four claims judged by the 95 % CI of the paired mean difference NN-SMC - SMC
+(:func:`claims`). This Monte Carlo varies the measurement noise only, with a batch runner of
+its own: a sweep's stored rollouts hold no control history, which the smoothness metric
+needs. ``dispersed`` adds a sweep of both controllers over the ``[dispersion]`` draws
+(``rvdjax.studies.montecarlo``).
 """
 
 from __future__ import annotations
@@ -166,12 +112,35 @@ def comparison_metrics(
     chatter_start: float,
     tail_fraction: float = 0.25,
 ) -> dict[str, np.ndarray]:
-    """The metrics of :data:`METRICS` (module doc) of a batch of rollouts: those of
+    """The metrics of :data:`METRICS` of a batch of rollouts: those of
     ``rvdjax.sim.setup.rollout_metrics`` (``m``, arrays ``[n]``) and, from the trajectories
     ``traj`` (a batched ``Trajectory``, arrays ``[n, N, ...]``), the settling time of ``s``
     (``reach_band``: scalar or ``[6]``, units of ``s``), the steady-state RMS errors over the
     last ``tail_fraction`` of the horizon and the roughness after ``chatter_start`` (s).
-    Returns ``{name: [n]}``."""
+    Returns ``{name: [n]}``.
+
+    Times are recorded sample times, settling times ``rvdjax.sim.metrics.settling_time``; the
+    bands are the scenario's ``[criteria]``:
+
+    * ``settling_time``: first time after which the port position error stays below
+      ``criteria.settle_position`` (m) *and* the attitude error below
+      ``criteria.settle_attitude`` (rad), including the final state (``inf``: not settled);
+    * ``s_settling_time``: first time after which every ``|s_true_i|`` (the sliding variable
+      of the true state) stays below the reach band (``rvdjax.sim.criteria.reach_band``: with
+      ``criteria.reach_band = 0`` the noise floor of the SMC run started on the surface, the
+      same band for both controllers). This is a settling time of ``s``, not
+      ``rvdjax.sim.metrics.reach_time`` (the first entry of every ``|s_i|`` into the band);
+    * steady-state error: ``final_position_error`` (m), ``final_attitude_error`` (rad) and
+      their RMS over the last quarter of the horizon (``ss_position_rms``,
+      ``ss_attitude_rms``);
+    * ``force_chattering`` (N/s), ``torque_chattering`` (N m/s): total variation of the force
+      and of the torque per second after the fixed-time reaching bound;
+    * ``roughness`` (control smoothness, lower is smoother; dimensionless): after the reaching
+      bound, the mean over force and torque of ``sqrt(mean ||u_k+1 - u_k||^2) /
+      sqrt(mean ||u_k||^2)``: 0 for a constant control, ``sqrt(2)`` for white noise. It does
+      not reward using less control, which chattering does;
+    * ``delta_v`` (m/s), ``torque_impulse`` (N m s), ``max_force`` (N), ``max_torque`` (N m).
+    """
     g = lambda k: np.asarray(getattr(traj, k))
     t = g("t")
     t = t[0] if t.ndim == 2 else t
@@ -246,7 +215,24 @@ def claims(
     *,
     claim_time: float = CLAIM_TIME,
 ) -> list[dict]:
-    """The paper's four claims checked against the measured metrics (module doc)."""
+    """The paper's four claims checked against the measured metrics.
+
+    Each comes with its numbers and a verdict from the 95 % CI of the paired mean difference
+    NN-SMC - SMC (``reproduced`` if it excludes 0 in the paper's direction, ``contradicted``
+    if it excludes 0 in the other, else ``not significant``; the relative size of the
+    difference is reported beside it, ``negligible`` below 5 % of the SMC's mean):
+
+    1. "s converges within 4 s with NN-SMC": share of NN-SMC rollouts with
+       ``s_settling_time <= claim_time``; reproduced if its Wilson 95 % lower bound is at
+       least 0.9;
+    2. "conventional SMC chatters after reaching, NN-SMC less": ``force_chattering`` (the
+       torque's is reported beside it);
+    3. "NN-SMC control is smoother": ``roughness``;
+    4. "NN-SMC converges faster": ``settling_time`` (a rollout that never settles counts as
+       the end of the horizon in the paired difference; the counts are reported, and the
+       verdict is ``inconclusive`` when fewer than half of either controller's rollouts
+       settle).
+    """
     nn, smc = per["nn_smc"], per["smc"]
     out = []
 
@@ -345,7 +331,28 @@ def run(
     engine: str = "auto",
     log: Callable[[str], None] = lambda m: None,
 ) -> dict[str, Any]:
-    """The compare experiment (module doc); returns the content of ``metrics.json``.
+    """The compare experiment; returns the content of ``metrics.json``.
+
+    1. trains the networks offline (``rvdjax.studies.nn_training``, the budget of the
+       ``[nn]`` section) unless ``nets`` is given;
+    2. runs both controllers on the same ``n`` measurement-noise realisations of the scenario
+       (the paper's experiment: one scenario, noise on; rollout ``i`` uses the key
+       ``fold_in(key(seed), i)`` for both controllers, so the comparison is paired), one
+       ``jit(vmap(simulate))`` call per controller; with ``ablation`` also the NN-SMC with its
+       online adaptation off (offline-trained gains only);
+    3. writes into ``out``: ``metrics.json`` (per-controller statistics with 95 % bootstrap
+       confidence intervals of the mean, paired NN-SMC - SMC differences, the claims check,
+       the training report, criteria, timings), the paper's figures side by side, (a) SMC and
+       (b) NN-SMC, for rollout 0 (``fig2_position.png``, ``fig3_attitude.png``,
+       ``fig4_force.png``, ``fig5_torque.png``, ``sliding_variable.png``; with ``figures``)
+       plus ``gains.png`` (the NN-SMC's reaching gains), ``trajectory_smc.npz``,
+       ``trajectory_nn_smc.npz``, ``nn_checkpoint.npz``, ``config.toml``.
+
+    ``dispersed``: also a sweep of both controllers through
+    ``rvdjax.studies.montecarlo.run_montecarlo`` (controllers ``"smc"`` and ``"nn_smc"``): the
+    ``[dispersion]`` draws of initial pose and twist, model mismatch and disturbance
+    (``rvdjax.sim.dispersion``), identical per rollout index for both controllers; its
+    statistics go to ``metrics.json["dispersed"]``.
 
     ``scn``: the scenario, with the budget overrides already applied (:data:`QUICK_OVERRIDES`
     for ``quick``, :data:`FULL_OVERRIDES` for ``full``: the flags only label the result);

@@ -1,28 +1,14 @@
 """Running a sweep: chunks in order, stored and resumed, then results, summary and plots.
 
-Storage (``out`` given; ``rvdjax.studies.montecarlo.store``): a rerun with the same arguments
-resumes: finished chunks are verified and skipped. An interruption (SIGINT, kill) loses at
-most the chunk in flight; temporary files are never read (stale ones are removed on the next
-single-process run). When every chunk is done: ``results.npz`` (every per-rollout array,
-rollout order), ``envelope.npz``, ``summary.json`` (``summary.summarize``) and the plots
-``envelope.png``, ``hist_settling_time.png``, ``hist_delta_v.png``. Files are
-byte-reproducible (fixed zip timestamps).
-
-Multi-process (``rvdjax.sim.distributed``, ``docs/distributed.md``). Run the same command or
-script in every process, with ``out`` on a shared file system::
-
-    rvdjax montecarlo ... --out /shared/run --coordinator host0:1234 --num-processes P \
-        --process-id p                          # or distributed.initialize(...) in Python
-
-Process ``p`` of ``P`` owns the chunks ``k`` with ``k % P == p`` and runs them on its own
-local devices (``jax.local_devices()``: no cross-host collectives inside a chunk), writing its
-own chunk files; process 0 creates the directory and the manifest and keeps it up to date;
-all processes meet at barriers (``multihost_utils.sync_global_devices``) before and after the
-sweep, then process 0 writes the results and the others read them back. Draws depend on the
-seed and the rollout index only and the chunk layout on ``chunk_size`` only, so the results
-do not depend on ``P`` (bit for bit when every device runs as many rollouts per chunk; to
-rounding, ~1e-10 relative, otherwise) and a rerun resumes from whatever chunks exist,
-whatever the process or device count of the run that stored them.
+:func:`run_montecarlo` runs the chunks of a sweep, each one jitted call over the local
+devices; with ``out`` it stores every chunk atomically as it finishes
+(``rvdjax.studies.montecarlo.store``), so an interruption loses at most the chunk in flight
+and a rerun with the same arguments resumes. When every chunk is done it writes the results,
+the summary and the plots (:func:`plot`), byte-reproducibly. In a multi-process job
+(``rvdjax.sim.distributed``, docs/distributed.md) each process runs its own share of the
+chunks into a shared ``out``. Draws depend on the seed and the rollout index only and the
+chunk layout on ``chunk_size`` only, so the results do not depend on the number of processes
+or devices, and a rerun resumes whatever process or device count stored the chunks.
 """
 
 from __future__ import annotations
@@ -233,6 +219,24 @@ def run_montecarlo(
     Returns:
         a :class:`MonteCarloResult` (on multi-host runs, every process gets it after the
         final barrier, read back from ``out``).
+
+    Storage (``out`` given): a rerun with the same arguments resumes: finished chunks are
+    verified and skipped. An interruption (SIGINT, kill) loses at most the chunk in flight;
+    temporary files are never read (stale ones are removed on the next single-process run).
+    When every chunk is done: ``results.npz`` (every per-rollout array, rollout order),
+    ``envelope.npz``, ``summary.json`` (``summary.summarize``) and the plots
+    ``envelope.png``, ``hist_settling_time.png``, ``hist_delta_v.png``. Files are
+    byte-reproducible (fixed zip timestamps).
+
+    Multi-process (``rvdjax.sim.distributed``, ``docs/distributed.md``): run the same command
+    or script in every process, with ``out`` on a shared file system (``rvdjax montecarlo
+    ... --out /shared/run --coordinator host0:1234 --num-processes P --process-id p``, or
+    ``distributed.initialize(...)`` in Python). Process ``p`` of ``P`` owns the chunks ``k``
+    with ``k % P == p`` and runs them on its own local devices, writing its own chunk files;
+    process 0 creates the directory and the manifest and keeps it up to date; all processes
+    meet at barriers before and after the sweep, then process 0 writes the results and the
+    others read them back. The results do not depend on ``P``: bit for bit when every device
+    runs as many rollouts per chunk, to rounding (~1e-10 relative) otherwise.
     """
     _check_args(n, seed, chunk_size)
     s = _setup(scn, controller, nets)
@@ -246,6 +250,8 @@ def run_montecarlo(
     pidx, pcount = jax.process_index(), jax.process_count()
     if out is None:  # in memory: this process runs every chunk
         pidx, pcount = 0, 1
+    # process p of P owns the chunks k % P == p and runs them on its local devices
+    # (jax.local_devices(): no cross-host collectives inside a chunk)
     owned = [c for c in range(n_chunks) if c % pcount == pidx]
     bounds = {c: (c * chunk_size, min(n, (c + 1) * chunk_size)) for c in range(n_chunks)}
 
@@ -281,7 +287,7 @@ def run_montecarlo(
     if outdir is not None:
         if pidx == 0:
             manifest = store.prepare_dir(outdir, manifest, scn_toml, cleanup=pcount == 1)
-        barrier("rvdjax.montecarlo.start")
+        barrier("rvdjax.montecarlo.start")  # multihost_utils.sync_global_devices
         if pidx != 0:
             manifest = store.prepare_dir(outdir, manifest, scn_toml, cleanup=False)
         for c in owned:

@@ -1,4 +1,11 @@
-"""Differentiable tuning of the controller (module doc of ``rvdjax.studies.tune.run``)."""
+"""Differentiable tuning of the controller (module doc of ``rvdjax.studies.tune.run``).
+
+* ``params``: free coordinates of the gains (every value valid);
+* ``objective``: the objective of a batch of dispersed rollouts and its gradient;
+* ``cmaes``: the CMA-ES baseline;
+* ``loop``: the optimisation loops (validation, early stopping, history);
+* ``run``: :func:`run`, checkpoints, resume and outputs.
+"""
 
 from rvdjax.studies.tune.cmaes import CMAState, cma_ask, cma_init, cma_tell
 from rvdjax.studies.tune.loop import MAX_NONFINITE

@@ -2,26 +2,12 @@
 per rollout, differentiable with respect to the controller's free parameters.
 
 Rollout ``i`` of a batch is exactly rollout ``i`` of ``rvdjax.studies.montecarlo`` with the
-same seed (``rvdjax.sim.dispersion.dispersed_rollout``: the same draws and noise key);
-per rollout (:func:`objective_terms`, weights in ``[tune]``)::
-
-    J = w_p int |port error| dt + w_a int angle(E) dt + w_dv delta_v + w_ti torque_impulse
-        + w_fc force_chattering + w_tc torque_chattering
-        + w_lim int sum_i [max(0, |F_i|/F_lim - 1) + max(0, |M_i|/M_lim - 1)] dt
-        + w_cor int max(0, lateral - tan(alpha) max(0, along)) inside(t) dt
-
-The error integrals use the trapezoidal rule on the recorded samples (and the final state),
-the limit excess the rectangle rule; ``delta_v``, ``torque_impulse`` and the chattering of the
-force (N/s) and of the torque (N m/s) are the closed loop's full-rate integrals (chattering
-over the fixed window after the default gains' reaching-time bound, for every candidate
-alike). The corridor term is the port's lateral distance (m) beyond the approach corridor's
-cone (half-angle ``alpha`` about the docking axis, apex at the target port; ``along`` and
-``lateral``: the port error's components along and across the axis), weighted by a smooth
-indicator of being inside the keep-out sphere, ``inside = sigmoid((R - |p|) / 0.1 m)``, and
-one of being outside the capture envelope (``sigmoid((|d| - r_dock) / (0.1 r_dock))``, the
-metric's exemption of the docked port): the differentiable counterpart of the corridor
-violation of ``rvdjax.sim.metrics``. Every term is made dimensionless by its weight's unit:
-no two quantities of different units are added.
+same seed (``rvdjax.sim.dispersion.dispersed_rollout``: the same draws and noise key). Each
+rollout is scored by a weighted sum of error integrals, control effort, chattering, actuator
+limit excess and a smooth corridor term (:func:`objective_terms`, weights in ``[tune]``);
+every term is made dimensionless by its weight's unit, so no two quantities of different
+units are added. :func:`loss_and_grad` gives a batch's mean and its gradient, the batch split
+over the device mesh.
 """
 
 from __future__ import annotations
@@ -186,8 +172,17 @@ def controller_params(problem: Problem, theta):
 
 def corridor_excess(tr: closed_loop.Trajectory, c: Criteria) -> Float[Array, " N"]:
     """Per record: the port's lateral distance beyond the corridor's cone (m) times the
-    smooth indicators of being inside the keep-out sphere and outside the capture envelope
-    (module doc); 0 inside the corridor."""
+    smooth indicators of being inside the keep-out sphere and outside the capture envelope;
+    0 inside the corridor.
+
+    ``max(0, lateral - tan(alpha) max(0, along))`` with the cone of half-angle ``alpha``
+    about the docking axis, apex at the target port (``along`` and ``lateral``: the port
+    error's components along and across the axis), weighted by the smooth indicator of being
+    inside the keep-out sphere, ``inside = sigmoid((R - |p|) / 0.1 m)``, and one of being
+    outside the capture envelope (``sigmoid((|d| - r_dock) / (0.1 r_dock))``, the metric's
+    exemption of the docked port): the differentiable counterpart of the corridor violation
+    of ``rvdjax.sim.metrics``.
+    """
     d = tr.rel_position
     along = d @ c.axis
     lateral = safe_norm(d - along[:, None] * c.axis)
@@ -200,7 +195,21 @@ def corridor_excess(tr: closed_loop.Trajectory, c: Criteria) -> Float[Array, " N
 def objective_terms(
     tr: closed_loop.Trajectory, sim: closed_loop.Simulation, limits, crit: Criteria
 ):
-    """The unweighted terms (:data:`TERMS`) of one rollout, ``[8]`` (module doc)."""
+    """The unweighted terms (:data:`TERMS`) of one rollout, ``[8]``.
+
+    Weighted by ``[tune]``::
+
+        J = w_p int |port error| dt + w_a int angle(E) dt + w_dv delta_v + w_ti torque_impulse
+            + w_fc force_chattering + w_tc torque_chattering
+            + w_lim int sum_i [max(0, |F_i|/F_lim - 1) + max(0, |M_i|/M_lim - 1)] dt
+            + w_cor int max(0, lateral - tan(alpha) max(0, along)) inside(t) dt
+
+    The error integrals use the trapezoidal rule on the recorded samples (and the final
+    state), the limit excess the rectangle rule; ``delta_v``, ``torque_impulse`` and the
+    chattering of the force (N/s) and of the torque (N m/s) are the closed loop's full-rate
+    integrals (chattering over the fixed window after the default gains' reaching-time bound,
+    for every candidate alike). The corridor term is :func:`corridor_excess`.
+    """
     h = sim.dt * sim.save_every
     pos = safe_norm(tr.rel_position)
     att = tr.attitude_error

@@ -1,55 +1,13 @@
 """Differentiable tuning of the controller through whole noisy closed-loop trajectories.
 
-``jax.grad`` through entire Monte Carlo batches of closed-loop rollouts tunes either the
-static gains of the fixed-time SMC or the gain network of the NN-tuned SMC with optax,
-against a gradient-free baseline (CMA-ES or random search) spending the same number of
-rollouts::
-
-    from rvdjax import Scenario, tune
-    res = tune.run(Scenario.paper(), what="gains", out="runs/tune")     # or method="cmaes"
-    res.metrics["validation_objective_initial"], res.metrics["validation_objective_final"]
-
-or ``rvdjax tune [--config F] [--set sec.key=value ...] [--what gains|network]
-[--method gradient|cmaes|random] [--steps N] [--quick] --out DIR``.
-
-* ``params``: free coordinates of the gains (every value valid);
-* ``objective``: the objective of a batch of dispersed rollouts and its gradient;
-* ``cmaes``: the CMA-ES baseline;
-* ``loop``: the optimisation loops (validation, early stopping, history);
-* ``run``: :func:`run`, checkpoints, resume and outputs.
-
-Gradients with bounded memory. The tuning rollouts run with ``Simulation.checkpoint``
-(``jax.checkpoint`` on each control period and on each block of ``record_every`` periods):
-reverse mode stores one carry and one record per block plus the carries of the block being
-differentiated, ``~ n_steps / record_every + record_every`` instead of every step's solver
-residuals (measured on the CPU, float64: 0.37 instead of 7.4 KB per rollout and control
-period at ``record_every = 1``, still linear in the horizon; ``record_every = 0`` picks the
-divisor of ``n_steps`` nearest its square root: memory ~ sqrt(n_steps), 8.4 MB for 256
-rollouts of 2000 periods, at the price of sampling the training objective's integrals every
-~sqrt(n_steps) periods, which over-weights the initial force spike in the limit term).
-``tune.horizon`` truncates the training horizon (validation and test always use
-``sim.horizon``, recording every control period).
-
-Checkpoints. ``out/checkpoint.npz`` (``rvdjax.io.checkpoint``, every ``checkpoint_every``
-steps, atomically) holds the iterate, the optimizer state, the best validated iterate, the
-counters and the history, and a fingerprint of everything that defines the run (the scenario
-outside ``[tune]``, the ``[tune]`` keys that change the iterates of this method, what,
-method, initial parameters; not e.g. ``tune.steps``, so a finished run can be extended). A
-rerun with the same arguments resumes and continues exactly as an uninterrupted run would
-(the draws depend on the step index only); a checkpoint of another run in ``out`` is an error.
-
-Devices and processes. Every batch (training, validation, test, a baseline's population) is
-split over the mesh of ``jax.devices()``: every CPU device of this process (``rvdjax tune``
-makes one per core), or every device of every process of a multi-process job
-(``rvdjax.sim.distributed``); the objective and its gradient are summed across the mesh, so
-all processes take the same step, and process 0 alone writes ``out``.
-
-Outputs (``out``): ``metrics.json`` (``validation_objective_initial`` / ``_final`` with their
-standard errors, the paired per-rollout improvement, the same on the test set
-``tune.test_seed``, the objective's terms, budget, timings and the history), ``params.json``,
-``tuned.toml`` (the scenario with the tuned ``[controller]`` gains, for ``--what gains``) or
-``networks.npz`` (``rvdjax.control.networks.save``, for ``--what network``),
-``learning_curve.png``.
+``jax.grad`` through entire Monte Carlo batches of closed-loop rollouts (the objective of
+``rvdjax.studies.tune.objective``) tunes either the static gains of the fixed-time SMC or the
+gain network of the NN-tuned SMC with optax, against a gradient-free baseline (CMA-ES or
+random search) spending the same number of rollouts. :func:`run` (``rvdjax tune``) is one run:
+the optimisation loop with validation and early stopping (``rvdjax.studies.tune.loop``),
+exact resume from checkpoints, every batch split over the devices and processes, and the
+outputs. The training rollouts are rematerialised (``Simulation.checkpoint``) so that the
+gradient's memory stays bounded (docs/performance.md, "Gradient memory").
 """
 
 from __future__ import annotations
@@ -270,7 +228,44 @@ def run(
     plot: bool = True,
     engine: str = "auto",
 ) -> TuneResult:
-    """Tune the controller of ``scn`` (module doc); returns a :class:`TuneResult`.
+    """Tune the controller of ``scn``; returns a :class:`TuneResult`.
+
+    ::
+
+        from rvdjax import Scenario, tune
+        res = tune.run(Scenario.paper(), what="gains", out="runs/tune")     # or method="cmaes"
+        res.metrics["validation_objective_initial"], res.metrics["validation_objective_final"]
+
+    Gradients with bounded memory: the training rollouts run with ``Simulation.checkpoint``
+    (``jax.checkpoint`` on each control period and on each block of ``tune.record_every``
+    periods): reverse mode stores one carry and one record per block plus the carries of the
+    block being differentiated, ``~ n_steps / record_every + record_every`` instead of every
+    step's solver residuals; ``record_every = 0`` picks the divisor of ``n_steps`` nearest its
+    square root (memory ~ sqrt(n_steps); measurements and the price in docs/performance.md).
+    ``tune.horizon`` truncates the training horizon (validation and test always use
+    ``sim.horizon``, recording every control period).
+
+    Checkpoints: ``out/checkpoint.npz`` (``rvdjax.io.checkpoint``, every
+    ``tune.checkpoint_every`` steps, atomically) holds the iterate, the optimizer state, the
+    best validated iterate, the counters and the history, and a fingerprint of everything
+    that defines the run (the scenario outside ``[tune]``, the ``[tune]`` keys that change the
+    iterates of this method, what, method, initial parameters; not e.g. ``tune.steps``, so a
+    finished run can be extended). A rerun with the same arguments resumes and continues
+    exactly as an uninterrupted run would (the draws depend on the step index only); a
+    checkpoint of another run in ``out`` is an error.
+
+    Devices and processes: every batch (training, validation, test, a baseline's population)
+    is split over the mesh of ``jax.devices()``: every CPU device of this process
+    (``rvdjax tune`` makes one per core), or every device of every process of a
+    multi-process job (``rvdjax.sim.distributed``); the objective and its gradient are summed
+    across the mesh, so all processes take the same step, and process 0 alone writes ``out``.
+
+    Outputs (``out``): ``metrics.json`` (``validation_objective_initial`` / ``_final`` with
+    their standard errors, the paired per-rollout improvement, the same on the test set
+    ``tune.test_seed``, the objective's terms, budget, timings and the history),
+    ``params.json``, ``tuned.toml`` (the scenario with the tuned ``[controller]`` gains, for
+    ``what = "gains"``) or ``networks.npz`` (``rvdjax.control.networks.save``, for
+    ``what = "network"``), ``learning_curve.png``, ``checkpoint.npz``.
 
     Args:
         scn: the scenario (its ``[tune]`` section sets everything not given here).
