@@ -1,6 +1,6 @@
-"""The benchmark sets behind ``rvdjax bench``: the quick set (about 2 minutes on 2 cores) and
-the standard one, each in one process, with the baselines of the same run
-(``rvdjax.bench.baselines``) and the ratios between them.
+"""The benchmark sets behind ``rvdjax bench``: the quick set and the standard one, each in
+one process, with the baselines of the same run (``rvdjax.bench.baselines``) and the ratios
+between them.
 
 ``rvdjax bench --quick`` runs float32 at one batch, one gradient batch and one SciPy rollout;
 without ``--quick`` it runs batches 1-4096 in float32 and float64 and the gradient at batch

@@ -48,9 +48,8 @@ __all__ = [
 EFFORT_WEIGHT = 0.1
 
 #: Forward batches larger than this per device run as ``lax.map`` over vmapped chunks of it
-#: (:func:`forward_fn`), which keeps the loop's working set in cache: on the 2-core test
-#: machine (2 devices, batch 4096, float32) chunks of 1024 ran at 810 rollouts/s against
-#: 700-750 for 512, 2048 or one vmap.
+#: (:func:`forward_fn`), which keeps the loop's working set in cache (the chunk sizes
+#: measured: ``docs/performance.md``, "Measured").
 DEFAULT_CHUNK = 1024
 
 #: ``rvdjax bench`` does not run a gradient whose XLA memory estimate exceeds this (bytes).
@@ -183,7 +182,8 @@ def gradient_fns(devices, chunk: int | None = None, engine: str = "vmap"):
     Data parallel: each device differentiates the mean over its share of the keys
     (``shard_map``) and the shares are averaged once (``pmean``). Left to ``jit``'s
     partitioner, the gradient w.r.t. the replicated gains was reduced across devices inside
-    the backward loop, and 2 devices ran the gradient only ~1.3x faster than one.
+    the backward loop, which wasted most of the second device (``docs/performance.md``, "One
+    JAX device per CPU core").
     """
 
     key = (tuple(devices), chunk, engine)

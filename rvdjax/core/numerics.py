@@ -45,9 +45,9 @@ def nonneg_pow(a: Float[ArrayLike, "..."], p: Float[ArrayLike, "..."]) -> Float[
     there (0 for ``p > 0``, 1 for ``p = 0``, inf for ``p < 0``).
 
     Why not ``a ** p``: XLA's CPU backend emits a float ``pow`` as a scalar libm call per
-    element, and ``exp``, ``log`` as vectorised polynomials (float32, 2048-element arrays:
-    2.9 ns against 0.85 ns per element), and the controller takes 36 powers per control
-    period. The values agree with ``a ** p`` to a few ulp times ``1 + |p log a|``.
+    element, and ``exp``, ``log`` as vectorised polynomials (timings in
+    ``docs/performance.md``, "Scalar library calls"), and the controller takes 36 powers per
+    control period. The values agree with ``a ** p`` to a few ulp times ``1 + |p log a|``.
     Gradient-safe by a double ``where``: the derivative at ``a = 0`` is 0 (not
     ``0 * inf``), in ``a`` and in ``p``.
     """
@@ -100,8 +100,8 @@ def _horner(z, coeffs):
 def sincos(x: Float[ArrayLike, "..."]) -> tuple[Float[Array, "..."], Float[Array, "..."]]:
     """``(sin x, cos x)`` elementwise, in arithmetic XLA vectorises.
 
-    XLA's CPU backend evaluates ``sin`` and ``cos`` as scalar libm calls (float32, 2048
-    elements: 1.57 ns per element for both, against 0.61 ns here), and the closed loop takes
+    XLA's CPU backend evaluates ``sin`` and ``cos`` as scalar libm calls (timings in
+    ``docs/performance.md``, "Scalar library calls"), and the closed loop takes
     about 50 of them per control period (the SO(3)/SE(3) coefficient functions, the
     sinusoidal disturbance). This module registers it as the ``rvdjax.soa`` rule of batched
     ``sin`` and ``cos`` entries, so ``batch_last`` evaluates them with it (the library code
@@ -184,7 +184,7 @@ _ATAN = {
 @jax.custom_jvp
 def atan2(y: Float[ArrayLike, "..."], x: Float[ArrayLike, "..."]) -> Float[Array, "..."]:
     """``arctan2(y, x)`` elementwise, in arithmetic XLA vectorises (its own ``atan2`` is a
-    scalar libm call on CPU: float32, 7.4 ns per element against 0.39 ns here).
+    scalar libm call on CPU; timings in ``docs/performance.md``, "Scalar library calls").
 
     ``min(|x|, |y|) / max(|x|, |y|)`` in [0, 1], Cephes' atan on it, and the octant restored.
     Within 2 ulp (relative) of NumPy's float64 ``arctan2`` in float32 and float64
