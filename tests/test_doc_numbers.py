@@ -184,6 +184,11 @@ def _claims():
             PERF,
             f"{res('engine_default')['default_over_vmap']:.2f}x the rollouts/s of",
         ),
+        # the float32 warning of rvdjax tune: gradient_precision_realistic.json
+        "tune float32 warning": (
+            "rvdjax/studies/tune/run.py",
+            f"(on the realistic preset at 100 s, {100 * real['gradient_rel_error']:.0f} % of its",
+        ),
         # benchmarks/README.md, "Results"
         "bench headline": (
             BENCH,

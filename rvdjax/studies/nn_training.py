@@ -577,13 +577,20 @@ def gradient_agreement(
     out = {"ticks": int(rr.size), "tick_period_s": P * scn.sim.dt, "noise_draws": n_noise}
     for name, m in (("all", t >= 0), ("t<2s", t < 2.0), ("t>=4s", t >= 4.0)):
         a, b = gt[m], ge[m]
+        if not m.any():  # a horizon that ends before the window
+            out[name] = {"n": 0}
+            continue
         cos = np.sum(a * b, 1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1) + 1e-300)
         out[name] = {
             "n": int(m.sum()),
             "sign_agreement": float(np.mean(np.sign(a) == np.sign(b))),
             "median_cosine": float(np.median(cos)),
+            # None where either gradient is constant over the window (no correlation)
             "correlation_per_component": [
-                float(np.corrcoef(a[:, k], b[:, k])[0, 1]) for k in range(12)
+                float(np.corrcoef(a[:, k], b[:, k])[0, 1])
+                if np.ptp(a[:, k]) > 0 and np.ptp(b[:, k]) > 0
+                else None
+                for k in range(12)
             ],
             "median_abs_true": float(np.median(np.abs(a))),
             "median_abs_estimator": float(np.median(np.abs(b))),

@@ -163,11 +163,13 @@ def test_the_three_losses_against_numpy():
 # a constant (zero) estimator gradient has no correlation (NumPy warns, gives NaN), and a 1 s
 # run has no tick at t >= 4 s (an empty mean)
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
+@pytest.mark.filterwarnings("error::RuntimeWarning")
 def test_gradient_agreement_reports_a_fresh_estimator_as_blind_to_the_gains():
     """A fresh estimator is the persistence model (its prediction does not depend on the
     reaching control): its dJ/dks is exactly 0 at every tick, while the simulator's gradient
     of the true next-tick error is finite and nonzero; the tick count is rollouts x
-    ceil(ticks / every)."""
+    ceil(ticks / every). A constant gradient has no correlation and an empty window no
+    statistics: neither warns."""
     scn = SCN.with_overrides(["sim.horizon=1.0", 'sim.solver="euler"', "nn.hidden=3"])
     nets = networks.init_networks(jax.random.key(0), 3, build.nn_scales(scn))
     out = nn_training.gradient_agreement(scn, nets, n_rollouts=1, every=4, n_noise=1, seed=5)
@@ -177,5 +179,5 @@ def test_gradient_agreement_reports_a_fresh_estimator_as_blind_to_the_gains():
     assert a["n"] == out["ticks"] and a["median_abs_estimator"] == 0.0
     assert a["median_cosine"] == 0.0
     assert np.isfinite(a["median_abs_true"]) and a["median_abs_true"] > 0
-    assert np.all(np.isnan(a["correlation_per_component"]))
-    assert out["t>=4s"]["n"] == 0 and out["t<2s"]["n"] == a["n"]
+    assert a["correlation_per_component"] == [None] * 12
+    assert out["t>=4s"] == {"n": 0} and out["t<2s"]["n"] == a["n"]

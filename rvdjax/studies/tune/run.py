@@ -196,19 +196,14 @@ def quick_overrides(scn: Scenario) -> list[str]:
 
 
 def _warn_float32(scn: Scenario) -> None:
-    """Warn that a float32 tuning gradient can be mostly rounding error (``sim.dtype``).
-
-    Measured against float64 on the same keys (``docs/performance.md``, "float32 or
-    float64"): on the flight-like preset over 100-300 s, the float32 gradient of this
-    objective is off by 12-13 % of its norm. At 100 s that is about 3x the sampling error of
-    the preset's batch of 8 rollouts, so float32 makes the gradient noisier than its
-    minibatch does.
-    """
+    """Warn that a float32 tuning gradient can be mostly rounding error (``sim.dtype``;
+    measured against float64 on the same keys: ``docs/performance.md``, "float32 or
+    float64")."""
     if build.resolve_dtype(scn.sim.dtype) == np.float32:
         warnings.warn(
             "tuning in float32 (sim.dtype): the gradient's rounding error grows with the horizon "
-            "and can exceed its sampling noise (on the realistic preset 12-13 % of its norm over "
-            "100-300 s, at 100 s 3x the sampling error of a batch of 8; docs/performance.md); "
+            "and can exceed its sampling noise (on the realistic preset at 100 s, 24 % of its "
+            "norm: benchmarks/results/gradient_precision_realistic.json, docs/performance.md); "
             "tune in float64 unless memory or an accelerator needs float32",
             stacklevel=3,
         )
