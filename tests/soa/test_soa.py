@@ -8,6 +8,7 @@ going through ``jax.vmap``.
 """
 
 import collections
+import inspect
 import logging
 
 import jax
@@ -138,8 +139,9 @@ def test_numerics_registers_sincos_for_batched_sin_and_cos():
 
 
 def test_register_rule_takes_elementwise_primitive_objects():
+    # the function's own check, past the suite's runtime type checker (tests/typecheck.py)
     with pytest.raises(TypeError, match="primitive object"):
-        register_rule("sin", numerics._sin_entry)
+        inspect.unwrap(register_rule)("sin", numerics._sin_entry)
     with pytest.raises(ValueError, match="not an elementwise primitive"):
         register_rule(lax.scan_p, numerics._sin_entry)
 

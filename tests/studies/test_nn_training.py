@@ -1,5 +1,7 @@
 """rvdjax.studies.nn_training: the dataset of conventional-SMC rollouts and offline training."""
 
+import inspect
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -74,7 +76,7 @@ def test_the_dataset_sees_what_the_guided_delayed_controller_saw():
     assert ds.rho.shape == (4, 6, 6) and np.all(np.isfinite(ds.rho))
     # the diagnostic restarts the plant from states rebuilt against D: refused here, by name
     with pytest.raises(ConfigError, match="guidance.enabled") as e:
-        nn_training.gradient_agreement(scn, None)
+        inspect.unwrap(nn_training.gradient_agreement)(scn, None)  # refused before nets
     assert e.value.path == "guidance.enabled"
 
 

@@ -8,6 +8,7 @@ compiles once per worker.
 """
 
 import dataclasses
+import inspect
 import json
 import math
 import types
@@ -482,7 +483,6 @@ def test_gradients_through_the_smooth_saturations_match_finite_differences():
 def test_corridor_term_is_the_lateral_excess_inside_the_keep_out_sphere():
     """Hand-made port positions against the cone, the sphere and the capture envelope in
     numpy (the last position: 2 cm off axis at the port, docked, so exempt)."""
-    import types
 
     from rvdjax import build
     from rvdjax.config import preset
@@ -491,7 +491,9 @@ def test_corridor_term_is_the_lateral_excess_inside_the_keep_out_sphere():
     d = np.array(
         [[2.0, 0.1, 0.0], [2.0, 1.0, 0.0], [-0.5, 0.3, 0.0], [20.0, 9.0, 0.0], [0.0, 0.02, 0.0]]
     )
-    got = np.asarray(tune.objective.corridor_excess(types.SimpleNamespace(rel_position=d), c))
+    # a stand-in trajectory: past the suite's runtime type checker (tests/typecheck.py)
+    excess = inspect.unwrap(tune.objective.corridor_excess)
+    got = np.asarray(excess(types.SimpleNamespace(rel_position=d), c))
     tan = math.tan(math.radians(10.0))
     lat = np.hypot(d[:, 1], d[:, 2])
     inside = 1 / (1 + np.exp(-(5.0 - np.linalg.norm(d + [1.0, 0, 0], axis=1)) / 0.1))
@@ -550,7 +552,7 @@ def test_the_loops_find_the_known_minimum_of_a_quadratic(monkeypatch, method):
     monkeypatch.setattr(loop, "loss_and_grad", _fake_loss_and_grad)
     monkeypatch.setattr(loop, "population_objective", _fake_population_objective)
     theta0 = {"a": jnp.zeros(3), "b": jnp.zeros(())}
-    problem = types.SimpleNamespace(what="gains")
+    problem = tune.make_problem(SCN, "gains")  # its rollouts are never run here
     common = ["tune.batch=2", "tune.patience=0", "tune.validate_every=8", "tune.clip_norm=1"]
     if method == "gradient":
         t = SCN.with_overrides(
