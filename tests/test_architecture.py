@@ -25,6 +25,7 @@ RANK = {
     "plots": 2,
     "control": 3,
     "config": 3,
+    "nav": 3,
     "sim": 4,
     "studies": 5,
     "bench": 6,
