@@ -10,6 +10,6 @@ scenario (``rvdjax.sim`` builds the pytrees and wires them into the closed loop)
   gyro bias: propagation, Joseph-form tangent-space updates, NEES and NIS (N4-N8).
 """
 
-from rvdjax.nav import sensors
+from rvdjax.nav import ekf, sensors
 
-__all__ = ["sensors"]
+__all__ = ["ekf", "sensors"]
