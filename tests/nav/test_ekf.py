@@ -265,11 +265,11 @@ def _pose_update_grads(s, zs, valid):
 
 def test_update_without_measurement_is_an_exact_no_op_with_finite_gradients():
     s = _state()
-    garbage = jnp.zeros((4, 4))  # not even a group element
+    garbage = jnp.full((4, 4), jnp.nan)  # not even a number
     out, nis = ekf.update_pose(s, garbage, jnp.eye(6), jnp.asarray(False))
     jax.tree.map(np.testing.assert_array_equal, out, s)
     assert nis == 0
-    out, nis = ekf.update_gyro(s, jnp.full(3, 1e3), jnp.zeros(3), jnp.eye(3), jnp.asarray(False))
+    out, nis = ekf.update_gyro(s, garbage[0, :3], jnp.zeros(3), jnp.eye(3), jnp.asarray(False))
     jax.tree.map(np.testing.assert_array_equal, out, s)
     # values and gradients: no measurement, zero innovation, a rotation of pi -/+ and at pi
     axis = np.array([1.0, 2.0, -2.0]) / 3

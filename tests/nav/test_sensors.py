@@ -155,7 +155,8 @@ def test_gyro_white_noise_walk_and_markov_statistics():
     err, valid, gs = _gyro_run(gyro, jax.random.split(jax.random.key(2), 4000))
     assert bool(jnp.all(valid))
     err0 = np.asarray(err[:, 0] - gyro.turn_on_bias)  # first sample: the bias is b0 only
-    np.testing.assert_allclose(err0.std(axis=0), math.sqrt(sn.gyro_variance(gyro, DT)), rtol=0.05)
+    np.testing.assert_allclose(err0.std(axis=0), float(gyro.arw) / math.sqrt(DT), rtol=0.05)
+    np.testing.assert_allclose(sn.gyro_variance(gyro, DT), float(gyro.arw) ** 2 / DT)
     np.testing.assert_allclose(err0.mean(axis=0), 0.0, atol=4 * err0.std() / math.sqrt(4000))
     t = N_GYRO * DT  # after t: walk variance rrw^2 t, Markov (1 - exp(-2t/tau)) sigma_bi^2
     np.testing.assert_allclose(np.asarray(gs.walk).std(), float(gyro.rrw) * math.sqrt(t), rtol=0.05)
