@@ -9,6 +9,7 @@ lists (solvers, disturbance kinds) and the atomic writer.
 
 from rvdjax.config.control import ControllerConfig, GuidanceConfig, NNConfig
 from rvdjax.config.criteria import CriteriaConfig
+from rvdjax.config.navigation import FILTERS, NavigationConfig
 from rvdjax.config.plant import (
     PAPER_TARGET_INERTIA,
     TORQUE_SOURCES,
@@ -48,6 +49,8 @@ __all__ = [
     "ControllerConfig",
     "GuidanceConfig",
     "NoiseConfig",
+    "NavigationConfig",
+    "FILTERS",
     "MismatchConfig",
     "SimConfig",
     "CriteriaConfig",

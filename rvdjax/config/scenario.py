@@ -19,6 +19,7 @@ from typing import Any, ClassVar
 
 from rvdjax.config.control import ControllerConfig, GuidanceConfig, NNConfig
 from rvdjax.config.criteria import CriteriaConfig
+from rvdjax.config.navigation import NavigationConfig
 from rvdjax.config.plant import (
     PAPER_TARGET_INERTIA,
     ActuatorConfig,
@@ -130,6 +131,7 @@ class Scenario:
     controller: ControllerConfig = _section_field(ControllerConfig)
     guidance: GuidanceConfig = _section_field(GuidanceConfig)
     noise: NoiseConfig = _section_field(NoiseConfig)
+    navigation: NavigationConfig = _section_field(NavigationConfig)
     mismatch: MismatchConfig = _section_field(MismatchConfig)
     sim: SimConfig = _section_field(SimConfig)
     criteria: CriteriaConfig = _section_field(CriteriaConfig)
@@ -155,6 +157,12 @@ class Scenario:
                 "orbit.a",
             )
         _check_actuators_and_guidance(self)
+        if self.navigation.filter != "ideal" and self.sim.mode != "sampled":
+            raise ConfigError(
+                f"navigation.filter = {self.navigation.filter!r} is invalid: need sim.mode = "
+                f"'sampled' (got {self.sim.mode!r}; the filter runs once per control period)",
+                "navigation.filter",
+            )
 
     # ---- constructors ----------------------------------------------------------------------
 
@@ -283,12 +291,14 @@ class Scenario:
         return Scenario.from_dict(d)
 
     def ideal(self) -> Scenario:
-        """A copy with an exact model (mismatch factors 1), no disturbance and no noise."""
+        """A copy with an exact model (mismatch factors 1), no disturbance and no noise (the
+        ideal navigation)."""
         return dataclasses.replace(
             self,
             mismatch=MismatchConfig(mass_factor=1.0, inertia_factor=1.0),
             disturbance=dataclasses.replace(self.disturbance, kind="none"),
             noise=dataclasses.replace(self.noise, pose=False, twist=False),
+            navigation=dataclasses.replace(self.navigation, filter="ideal"),
         )
 
 
