@@ -47,6 +47,8 @@ from rvdjax.core.dynamics import (
     error_twist,
 )
 from rvdjax.core.integrate import make_solver
+from rvdjax.nav import ekf, sensors
+from rvdjax.nav.navigator import Navigator
 from rvdjax.sim.closed_loop import Noise, Simulation
 from rvdjax.sim.dispersion import Dispersion
 from rvdjax.sim.metrics import Criteria
@@ -67,6 +69,7 @@ __all__ = [
     "disturbance",
     "cov_factor",
     "noise",
+    "navigation",
     "simulation",
     "criteria",
     "dispersion",
@@ -322,6 +325,67 @@ def noise(scn: Scenario, dtype=jnp.float64) -> Noise:
     )
 
 
+def _boresight_mount(port, dtype) -> jnp.ndarray:
+    """The sensor frame at ``port`` (chaser frame, m) with its z axis along ``port``
+    (outwards; ``+x`` for a port at the origin), by the shortest rotation from ``z``."""
+    p = np.asarray(port, float)
+    n = np.linalg.norm(p)
+    u = p / n if n > 0 else np.array([1.0, 0.0, 0.0])
+    z = np.array([0.0, 0.0, 1.0])
+    axis, c = np.cross(z, u), float(z @ u)
+    s = np.linalg.norm(axis)
+    phi = (
+        np.array([np.pi, 0.0, 0.0])
+        if s < 1e-12 and c < 0
+        else axis / max(s, 1e-300) * np.arctan2(s, c)
+    )
+    R = np.asarray(lie.so3_exp(jnp.asarray(phi, jnp.float64)))
+    return lie.from_rotation_translation(_c(R, dtype), _c(p, dtype))
+
+
+def navigation(scn: Scenario, dtype=jnp.float64) -> Navigator | None:
+    """The ``[navigation]`` section as a ``rvdjax.nav.navigator.Navigator`` (``None`` for
+    ``filter = "ideal"``). The camera sits at the chaser's docking port looking out along it,
+    the markers at the target's port; the filter's model is the controller's nominal one
+    (``[mismatch]``)."""
+    n = scn.navigation
+    if n.filter == "ideal":
+        return None
+    c = lambda x: _c(x, dtype)
+    deg, hour = math.pi / 180, 3600.0
+    true = plant_params(scn, dtype)
+    mm = scn.mismatch
+    plant = PlantParams(
+        true.gravity,
+        true.target,
+        true.chaser.scaled(c(mm.mass_factor), c(mm.inertia_factor)),
+    )
+    camera = sensors.PoseSensor(
+        mount=_boresight_mount(scn.docking.chaser_port, dtype),
+        marker=lie.from_rotation_translation(c(np.eye(3)), c(scn.docking.target_port)),
+        sigma0=c(n.camera_sigma0),
+        sigma_per_m=c(n.camera_sigma_per_m),
+        bias=c(n.camera_bias),
+        fov_half_angle=c(0.5 * n.camera_fov_deg * deg),
+        range_min=c(n.camera_range[0]),
+        range_max=c(n.camera_range[1]),
+        dropout_prob=c(n.camera_dropout_prob),
+        dropout_windows=c([n.camera_dropout_window]),
+        period=n.camera_rate_steps,
+    )
+    gyro = sensors.Gyro(
+        arw=c(n.gyro_arw * deg / math.sqrt(hour)),
+        bias_instability=c(n.gyro_bias_instability * deg / hour),
+        correlation_time=c(n.gyro_correlation_time),
+        rrw=c(n.gyro_rrw * deg / hour / math.sqrt(hour)),
+        turn_on_bias=c(np.asarray(n.gyro_turn_on_bias) * deg / hour),
+        period=n.gyro_rate_steps,
+    )
+    link = sensors.TargetLink(c(n.target_attitude_sigma * deg), c(n.target_rate_sigma * deg))
+    model = ekf.NavModel(plant, c(n.q_twist), c([n.q_bias] * 3), dynamics="relative")
+    return Navigator(model, camera, gyro, link, c(n.initial_std))
+
+
 def criteria(scn: Scenario, dtype=None) -> Criteria:
     """The metrics' thresholds and geometry (``rvdjax.sim.metrics.Criteria``) of ``[criteria]``
     and ``[guidance]`` (the docking axis from the target's centre through its port)."""
@@ -425,6 +489,7 @@ def simulation(
         save_every=scn.sim.save_every,
         substeps=scn.sim.substeps,
         mode=scn.sim.mode,
+        nav=navigation(scn, dtype),
     )
 
 

@@ -18,6 +18,12 @@ Sample ``k`` draws its noise from ``fold_in(key, k)``, so a rollout is reproduci
 key alone. With a latency of ``L`` periods the controller at sample ``k`` gets the
 measurement of sample ``k - L`` (of sample 0 while ``k < L``).
 
+Navigation (``navigation.filter = "ekf"``: ``Simulation.nav``, ``rvdjax.nav.navigator``):
+in place of that measurement the controller gets the error-state EKF's estimate of ``h`` and
+``sigma`` from the sensors, and the target's telemetry (docs/equations.md N1-N10); the filter
+state rides in the scan's carry beside the controller's, propagated with the saturated
+command of the period before. ``[noise]`` (and its latency) is then unused.
+
 Actuators (``rvdjax.core.actuators``, equations.md C16): the command is saturated (and
 pulse-width modulated, misaligned, scaled) before it reaches the plant; the reaction wheels'
 momentum is carried through the scan beside the plant state and updated exactly for the
@@ -56,6 +62,7 @@ from rvdjax.core.dynamics import (
 )
 from rvdjax.core.integrate import group_step
 from rvdjax.core.numerics import safe_norm
+from rvdjax.nav import navigator
 from rvdjax.soa import batch_last
 
 __all__ = [
@@ -137,6 +144,8 @@ class Simulation(eqx.Module):
         n_steps: number of control periods; ``save_every``: record every k-th sample
             (``n_steps`` is a multiple of it); ``substeps``: solver steps per period;
         solver: diffrax solver; mode: ``"sampled"`` or ``"continuous"``.
+        nav: the navigation filter and its sensors (``rvdjax.nav.navigator.Navigator``), or
+            ``None`` for the ideal measurement of ``noise`` (``navigation.filter``).
         checkpoint: rematerialise under reverse-mode AD (``jax.checkpoint`` on the
             per-sample step and on each block of ``save_every`` samples): a gradient stores
             one carry per block plus one per sample of the block being differentiated,
@@ -163,6 +172,7 @@ class Simulation(eqx.Module):
     substeps: int = eqx.field(static=True, default=1)
     mode: str = eqx.field(static=True, default="sampled")
     checkpoint: bool = eqx.field(static=True, default=False)
+    nav: navigator.Navigator | None = None
 
 
 class Trajectory(eqx.Module):
@@ -274,13 +284,19 @@ def simulate(sim: Simulation, key: Key[Array, ""]) -> Trajectory:
     zero = jnp.zeros((), dtype)
     dt = jnp.asarray(sim.dt, dtype)
     span = jnp.maximum(sim.n_steps * dt - sim.chatter_start, dt)
-    lag = sim.noise.latency
+    lag = sim.noise.latency if sim.nav is None else 0
 
     def step(carry, k):
-        x, cstate, u_prev, hw, res, buf, dv, ti, prop, tv_t, tv_f = carry
+        x, cstate, u_prev, hw, res, buf, dv, ti, prop, tv_t, tv_f, nc = carry
         t = k.astype(dtype) * dt
         kk = jax.random.fold_in(key, k)
-        meas = measure(x, sim.D, sim.noise, kk, t)
+        if sim.nav is None:
+            meas = measure(x, sim.D, sim.noise, kk, t)
+        else:  # the filter's estimate and the target's telemetry (rvdjax.nav.navigator)
+            nc, rel, tgt, _, _ = navigator.step(
+                sim.nav, nc, x, _chaser_rate(x), k, t, dt, jax.random.fold_in(kk, 1)
+            )
+            meas = Measurement(t, error_twist(rel, sim.D), rel, tgt)
         if lag:  # use the measurement of sample k - lag; the buffer holds the last `lag`
             used = jax.tree.map(lambda b: b[0], buf)
             buf = jax.tree.map(lambda b, m: jnp.concatenate([b[1:], m[None]]), buf, meas)
@@ -290,6 +306,9 @@ def simulate(sim: Simulation, key: Key[Array, ""]) -> Trajectory:
         torque, gyro, hw_new = wheel_torque(sim.actuators, torque_c, hw, _chaser_rate(x), dt)
         u = jnp.concatenate([torque, force])
         u_plant = jnp.concatenate([torque + gyro, force]) if sim.actuators.wheels else u
+        if nc is not None:  # what the filter knows of the wrench: the command, saturated
+            f_known = saturate(force_c, sim.actuators.force_max, sim.actuators.smooth)
+            nc = eqx.tree_at(lambda c: c.wrench, nc, jnp.concatenate([torque, f_known]))
         x_new = _advance(sim, x, t, (k + 1).astype(dtype) * dt, u_plant, kk, cstate)
         du = jnp.abs(u - u_prev)
         late = (k > 0) & (t >= sim.chatter_start)
@@ -314,7 +333,7 @@ def simulate(sim: Simulation, key: Key[Array, ""]) -> Trajectory:
             cstate_new.ks1,
             cstate_new.ks2,
         )
-        return (x_new, cstate_new, u, hw_new, res_new, buf, dv, ti, prop, tv_t, tv_f), rec
+        return (x_new, cstate_new, u, hw_new, res_new, buf, dv, ti, prop, tv_t, tv_f, nc), rec
 
     remat = (lambda f: jax.checkpoint(f, prevent_cse=False)) if sim.checkpoint else (lambda f: f)
     step_fn = remat(step)
@@ -330,8 +349,11 @@ def simulate(sim: Simulation, key: Key[Array, ""]) -> Trajectory:
         buf0 = jax.tree.map(lambda m: jnp.broadcast_to(m, (lag, *m.shape)), m0)
     n_blocks = sim.n_steps // sim.save_every
     z3 = jnp.zeros(3, dtype)
-    carry0 = (sim.x0, cstate0, jnp.zeros(6, dtype), z3, z3, buf0, zero, zero, zero, zero, zero)
-    (xf, _, _, hwf, _, _, dv, ti, prop, tv_t, tv_f), recs = jax.lax.scan(
+    nc0 = None
+    if sim.nav is not None:
+        nc0 = navigator.start(sim.nav, sim.x0, jax.random.fold_in(jax.random.fold_in(key, 0), 2))
+    carry0 = (sim.x0, cstate0, jnp.zeros(6, dtype), z3, z3, buf0, zero, zero, zero, zero, zero, nc0)
+    (xf, _, _, hwf, _, _, dv, ti, prop, tv_t, tv_f, _), recs = jax.lax.scan(
         remat(block), carry0, jnp.arange(n_blocks, dtype=jnp.int32)
     )
     final_rho = error_twist(xf.rel, sim.D)

@@ -1,0 +1,83 @@
+"""One control period of navigation: sample the sensors, run the filter, give the estimate.
+
+What the closed loop calls when ``navigation.filter = "ekf"`` (``rvdjax.sim.closed_loop``):
+at period ``k`` the filter is propagated over the last period with the wrench commanded
+then (N5-N6), updated with the gyro (N2, N9) and, when a pose sample is valid, with the
+camera (N1, N8), and the controller gets ``(h_hat, sigma_hat)`` and the target's telemetry
+(N3) in place of the truth. The carry (filter state, gyro bias processes, wrench) sits
+beside the controller's in the scan. Pose-sensor latency is not modelled here yet (the
+sample is used at its time of validity). Pure functions of ``equinox.Module``s.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int, Key
+
+from rvdjax.core import lie
+from rvdjax.core.dynamics import PlantState, RelativeState, TargetState
+from rvdjax.core.numerics import safe_norm
+from rvdjax.nav import ekf, sensors
+
+__all__ = ["Navigator", "NavCarry", "start", "step"]
+
+
+class Navigator(eqx.Module):
+    """The filter's model, the sensors and the prior: ``initial_std`` ``[15]`` (the 1-sigma
+    of the initial error ``[dxi; dsigma; db]``, N4, from which it is drawn)."""
+
+    model: ekf.NavModel
+    camera: sensors.PoseSensor
+    gyro: sensors.Gyro
+    link: sensors.TargetLink
+    initial_std: Float[Array, "15"]
+
+
+class NavCarry(eqx.Module):
+    """What navigation carries from one period to the next: the filter state, the gyro's
+    bias processes and the wrench commanded over the period that ends (N m, N)."""
+
+    filter: ekf.NavState
+    gyro: sensors.GyroState
+    wrench: Float[Array, "6"]
+
+
+def start(nav: Navigator, x0: PlantState, key: Key[Array, ""]) -> NavCarry:
+    """The prior: ``h_hat = h exp(-dxi)``, ``sigma_hat = sigma - dsigma``, ``b_hat = 0``,
+    ``dx ~ N(0, diag(initial_std^2))`` (``P_0`` the same)."""
+    dtype = x0.rel.sigma.dtype
+    e = nav.initial_std * jax.random.normal(key, (ekf.N,), dtype)
+    T = x0.rel.pose() @ lie.exp(-e[:6])
+    state = ekf.init(T, x0.rel.sigma - e[6:12], jnp.zeros(3, dtype), jnp.diag(nav.initial_std**2))
+    return NavCarry(state, sensors.gyro_init(nav.gyro), jnp.zeros(6, dtype))
+
+
+def step(
+    nav: Navigator,
+    carry: NavCarry,
+    x: PlantState,
+    omega_c: Float[Array, "3"],
+    k: Int[Array, ""],
+    t: Float[Array, ""],
+    dt: Float[Array, ""],
+    key: Key[Array, ""],
+) -> tuple[NavCarry, RelativeState, TargetState, Float[Array, ""], Bool[Array, ""]]:
+    """Period ``k`` at time ``t`` (s) for the true state ``x`` and chaser rate ``omega_c``
+    (rad/s). Returns ``(carry, estimate, target telemetry, pose NIS, pose sample valid)``;
+    the caller sets ``carry.wrench`` to the wrench it commands next."""
+    k_tgt, k_gyro, k_cam = jax.random.split(key, 3)
+    target = sensors.measure_target(nav.link, x.target, k_tgt)
+    moved = ekf.propagate(nav.model, carry.filter, carry.wrench, target, dt)
+    state = jax.tree.map(lambda a, b: jnp.where(k > 0, a, b), moved, carry.filter)
+    z, g_ok, gyro_state = sensors.measure_gyro(nav.gyro, carry.gyro, omega_c, k, dt, k_gyro)
+    Rg = sensors.gyro_variance(nav.gyro, dt) * jnp.eye(3, dtype=z.dtype)
+    state, _ = ekf.update_gyro(state, z, target.omega, Rg, g_ok)
+    sample = sensors.measure_pose(nav.camera, x.rel.pose(), k, t, k_cam)
+    rng = safe_norm(lie.translation(sensors.marker_pose(nav.camera, state.T)))  # estimated
+    R = sensors.relative_covariance(nav.camera, sensors.pose_covariance(nav.camera, rng))
+    hz = sensors.relative_pose(nav.camera, sample.T)
+    state, nis = ekf.update_pose(state, hz, R, sample.valid)
+    est = RelativeState(state.T[:3, :3], state.T[:3, 3], state.sigma)
+    return NavCarry(state, gyro_state, carry.wrench), est, target, nis, sample.valid

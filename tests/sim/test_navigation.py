@@ -1,0 +1,44 @@
+"""``[navigation]`` in the closed loop (rvdjax.sim.build.navigation, closed_loop, nav.navigator):
+``filter = "ideal"`` builds no filter (today's loop, unchanged); ``"ekf"`` runs the sensors
+and the EKF, and the paper scenario docks on the filter's estimate, finite in float64 and
+float32; the boundary refuses the filter in continuous mode."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rvdjax.config import ConfigError, Scenario
+from rvdjax.sim import build
+from rvdjax.sim import setup as su
+
+EKF = [
+    'navigation.filter="ekf"',
+    "navigation.camera_fov_deg=360.0",  # the paper's start is not in a camera's cone
+    "navigation.camera_range=[0.0, 200.0]",  # the camera sits at the port: down to contact
+    "sim.horizon=12.0",
+]
+
+
+def test_ideal_navigation_builds_no_filter():
+    assert Scenario().navigation.filter == "ideal"
+    assert build.simulation(Scenario()).nav is None
+    assert Scenario().with_overrides(EKF).ideal().navigation.filter == "ideal"
+
+
+def test_the_filter_needs_the_sampled_loop():
+    with pytest.raises(ConfigError, match=r"navigation\.filter = 'ekf' is invalid: need sim\.mode"):
+        Scenario().with_overrides(EKF + ['sim.mode="continuous"'])
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_paper_scenario_docks_on_the_filter_estimate(dtype):
+    scn = Scenario().with_overrides(EKF + [f'sim.dtype="{dtype}"'])
+    s = su.setup(scn)
+    assert s.sim.nav is not None and s.sim.nav.camera.period == 20
+    ev = su.evaluate(s, jax.random.key(0))
+    m = {k: np.asarray(v) for k, v in ev.metrics.items()}
+    assert ev.trajectory.rho.dtype == jnp.dtype(dtype)
+    assert bool(m["finite"])
+    assert np.isfinite(m["docking_time"]) and m["docking_time"] < 10.0
+    assert m["final_position_error"] < 0.05 and m["final_attitude_error"] < 0.01
