@@ -21,7 +21,7 @@ from rvdjax.core.dynamics import PlantState, RelativeState, TargetState
 from rvdjax.core.numerics import safe_norm
 from rvdjax.nav import ekf, sensors
 
-__all__ = ["Navigator", "NavCarry", "start", "step"]
+__all__ = ["Navigator", "NavCarry", "NavRecord", "start", "step", "estimation_metrics"]
 
 
 class Navigator(eqx.Module):
@@ -42,6 +42,21 @@ class NavCarry(eqx.Module):
     filter: ekf.NavState
     gyro: sensors.GyroState
     wrench: Float[Array, "6"]
+
+
+class NavRecord(eqx.Module):
+    """What navigation did at a sample (arrays ``[...]``, ``[..., N]`` when recorded):
+    ``error`` ``[15]`` the true error ``[dxi; dsigma; db]`` of the estimate (N4, after the
+    updates), ``std`` ``[15]`` the filter's 1-sigma ``sqrt(diag P)``, ``nees_pose`` and
+    ``nees_twist`` (6 dof each, N10), ``nis`` of the pose update (0 without one) and
+    ``pose_valid`` (a pose sample was used)."""
+
+    error: Float[Array, "15"]
+    std: Float[Array, "15"]
+    nees_pose: Float[Array, ""]
+    nees_twist: Float[Array, ""]
+    nis: Float[Array, ""]
+    pose_valid: Bool[Array, ""]
 
 
 def start(nav: Navigator, x0: PlantState, key: Key[Array, ""]) -> NavCarry:
@@ -65,8 +80,8 @@ def step(
     key: Key[Array, ""],
 ) -> tuple[NavCarry, RelativeState, TargetState, Float[Array, ""], Bool[Array, ""]]:
     """Period ``k`` at time ``t`` (s) for the true state ``x`` and chaser rate ``omega_c``
-    (rad/s). Returns ``(carry, estimate, target telemetry, pose NIS, pose sample valid)``;
-    the caller sets ``carry.wrench`` to the wrench it commands next."""
+    (rad/s). Returns ``(carry, estimate, target telemetry, record)``; the caller sets
+    ``carry.wrench`` to the wrench it commands next."""
     k_tgt, k_gyro, k_cam = jax.random.split(key, 3)
     target = sensors.measure_target(nav.link, x.target, k_tgt)
     moved = ekf.propagate(nav.model, carry.filter, carry.wrench, target, dt)
@@ -80,4 +95,36 @@ def step(
     hz = sensors.relative_pose(nav.camera, sample.T)
     state, nis = ekf.update_pose(state, hz, R, sample.valid)
     est = RelativeState(state.T[:3, :3], state.T[:3, 3], state.sigma)
-    return NavCarry(state, gyro_state, carry.wrench), est, target, nis, sample.valid
+    bias = sensors.gyro_bias(nav.gyro, carry.gyro)  # the bias of this period's sample
+    e = ekf.error_state(state, x.rel.pose(), x.rel.sigma, bias)
+    P = state.P
+    record = NavRecord(
+        e,
+        jnp.sqrt(jnp.maximum(jnp.diagonal(P), 0.0)),
+        ekf.nees(e[:6], P[:6, :6]),
+        ekf.nees(e[6:12], P[6:12, 6:12]),
+        nis,
+        sample.valid,
+    )
+    return NavCarry(state, gyro_state, carry.wrench), est, target, record
+
+
+def estimation_metrics(rec: NavRecord) -> dict[str, Float[Array, "..."]]:
+    """Per-rollout estimation errors of recorded samples (``rec`` arrays ``[..., N, ...]``):
+    RMS and final of the attitude (rad), position (m, the translation coordinate of
+    ``dxi``), rate (rad/s) and velocity (m/s) errors (norms of each 3-block); the mean NEES of
+    pose and twist (6 dof each) and the mean NIS over the pose updates (6 dof)."""
+    norms = {
+        name: jnp.sqrt(jnp.sum(rec.error[..., i : i + 3] ** 2, axis=-1))
+        for name, i in (("attitude", 0), ("position", 3), ("rate", 6), ("velocity", 9))
+    }
+    out = {}
+    for name, v in norms.items():
+        out[f"{name}_error_rms"] = jnp.sqrt(jnp.mean(v * v, axis=-1))
+        out[f"{name}_error_final"] = v[..., -1]
+    out["nees_pose_mean"] = jnp.mean(rec.nees_pose, axis=-1)
+    out["nees_twist_mean"] = jnp.mean(rec.nees_twist, axis=-1)
+    n = jnp.sum(rec.pose_valid, axis=-1)
+    out["nis_mean"] = jnp.sum(rec.nis, axis=-1) / jnp.maximum(n, 1)
+    out["pose_updates"] = n
+    return out

@@ -21,8 +21,10 @@ measurement of sample ``k - L`` (of sample 0 while ``k < L``).
 Navigation (``navigation.filter = "ekf"``: ``Simulation.nav``, ``rvdjax.nav.navigator``):
 in place of that measurement the controller gets the error-state EKF's estimate of ``h`` and
 ``sigma`` from the sensors, and the target's telemetry (docs/equations.md N1-N10); the filter
-state rides in the scan's carry beside the controller's, propagated with the saturated
-command of the period before. ``[noise]`` (and its latency) is then unused.
+state rides in the scan's carry beside the controller's, propagated with the wrench of the
+period before as flight software knows it: the force the thrusters were commanded to fire
+(saturated, pulse-width modulated; not their misalignment or scale error) and the torque of
+the wheels with their gyroscopic part. ``[noise]`` (and its latency) is then unused.
 
 Actuators (``rvdjax.core.actuators``, equations.md C16): the command is saturated (and
 pulse-width modulated, misaligned, scaled) before it reaches the plant; the reaction wheels'
@@ -191,6 +193,8 @@ class Trajectory(eqx.Module):
     ``torque_chattering`` (N m/s): the total variation of the force and of the torque after
     ``chatter_start``, per second of that window. ``final_rel_position``,
     ``final_attitude_error``, ``final_rho``: the errors of ``final``; ``final_wheel_momentum``.
+    ``nav``: with the filter, what navigation did at each recorded sample
+    (``rvdjax.nav.navigator.NavRecord``, arrays ``[N, ...]``); ``None`` without.
     """
 
     t: Float[Array, " N"]
@@ -216,6 +220,7 @@ class Trajectory(eqx.Module):
     propellant: Float[Array, ""]
     force_chattering: Float[Array, ""]
     torque_chattering: Float[Array, ""]
+    nav: navigator.NavRecord | None = None
 
 
 def _dynamics(sim: Simulation, x: PlantState, t, wrench_c):
@@ -261,6 +266,14 @@ def _advance(sim: Simulation, x, t0, t1, wrench, meas_noise_key, cstate):
     return x
 
 
+def _nominal_thrusters(act: Actuators) -> Actuators:
+    """``act`` without its misalignment and scale error: what flight software knows it fires
+    (saturation and pulse-width modulation are its own logic)."""
+    eye = jnp.eye(3, dtype=act.thrust_rotation.dtype)
+    one = jnp.ones_like(act.thrust_scale)
+    return eqx.tree_at(lambda a: (a.thrust_rotation, a.thrust_scale), act, (eye, one))
+
+
 def _chaser_rate(x: PlantState) -> Float[Array, "3"]:
     """The chaser's inertial body rate ``w_c = sigma_w + R_h^T w_t`` (rad/s, chaser frame)."""
     return x.rel.sigma[:3] + x.rel.R.T @ x.target.omega
@@ -293,7 +306,7 @@ def simulate(sim: Simulation, key: Key[Array, ""]) -> Trajectory:
         if sim.nav is None:
             meas = measure(x, sim.D, sim.noise, kk, t)
         else:  # the filter's estimate and the target's telemetry (rvdjax.nav.navigator)
-            nc, rel, tgt, _, _ = navigator.step(
+            nc, rel, tgt, nav_rec = navigator.step(
                 sim.nav, nc, x, _chaser_rate(x), k, t, dt, jax.random.fold_in(kk, 1)
             )
             meas = Measurement(t, error_twist(rel, sim.D), rel, tgt)
@@ -306,9 +319,9 @@ def simulate(sim: Simulation, key: Key[Array, ""]) -> Trajectory:
         torque, gyro, hw_new = wheel_torque(sim.actuators, torque_c, hw, _chaser_rate(x), dt)
         u = jnp.concatenate([torque, force])
         u_plant = jnp.concatenate([torque + gyro, force]) if sim.actuators.wheels else u
-        if nc is not None:  # what the filter knows of the wrench: the command, saturated
-            f_known = saturate(force_c, sim.actuators.force_max, sim.actuators.smooth)
-            nc = eqx.tree_at(lambda c: c.wrench, nc, jnp.concatenate([torque, f_known]))
+        if nc is not None:  # the filter knows the force fired: thrust() of nominal thrusters
+            f_known, _, _ = thrust(_nominal_thrusters(sim.actuators), force_c, res, dt)
+            nc = eqx.tree_at(lambda c: c.wrench, nc, jnp.concatenate([u_plant[:3], f_known]))
         x_new = _advance(sim, x, t, (k + 1).astype(dtype) * dt, u_plant, kk, cstate)
         du = jnp.abs(u - u_prev)
         late = (k > 0) & (t >= sim.chatter_start)
@@ -333,6 +346,8 @@ def simulate(sim: Simulation, key: Key[Array, ""]) -> Trajectory:
             cstate_new.ks1,
             cstate_new.ks2,
         )
+        if nc is not None:
+            rec = (*rec, nav_rec)
         return (x_new, cstate_new, u, hw_new, res_new, buf, dv, ti, prop, tv_t, tv_f, nc), rec
 
     remat = (lambda f: jax.checkpoint(f, prevent_cse=False)) if sim.checkpoint else (lambda f: f)
@@ -357,8 +372,9 @@ def simulate(sim: Simulation, key: Key[Array, ""]) -> Trajectory:
         remat(block), carry0, jnp.arange(n_blocks, dtype=jnp.int32)
     )
     final_rho = error_twist(xf.rel, sim.D)
+    nav_recs = recs[len(TRAJECTORY_FIELDS)] if sim.nav is not None else None
     return Trajectory(
-        *recs,
+        *recs[: len(TRAJECTORY_FIELDS)],
         final=xf,
         final_rho=final_rho,
         final_rel_position=port_error(xf.rel, sim.target_port, sim.chaser_port),
@@ -369,6 +385,7 @@ def simulate(sim: Simulation, key: Key[Array, ""]) -> Trajectory:
         propellant=prop,
         force_chattering=tv_f / span,
         torque_chattering=tv_t / span,
+        nav=nav_recs,
     )
 
 

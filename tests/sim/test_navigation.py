@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from rvdjax.config import ConfigError, Scenario
+from rvdjax.nav.navigator import estimation_metrics
 from rvdjax.sim import build
 from rvdjax.sim import setup as su
 
@@ -22,7 +23,8 @@ EKF = [
 
 def test_ideal_navigation_builds_no_filter():
     assert Scenario().navigation.filter == "ideal"
-    assert build.simulation(Scenario()).nav is None
+    sim = build.simulation(Scenario())
+    assert sim.nav is None
     assert Scenario().with_overrides(EKF).ideal().navigation.filter == "ideal"
 
 
@@ -42,3 +44,12 @@ def test_paper_scenario_docks_on_the_filter_estimate(dtype):
     assert bool(m["finite"])
     assert np.isfinite(m["docking_time"]) and m["docking_time"] < 10.0
     assert m["final_position_error"] < 0.05 and m["final_attitude_error"] < 0.01
+    # what navigation did, per recorded sample, and its per-rollout summary
+    rec = ev.trajectory.nav
+    n = ev.trajectory.t.shape[0]
+    assert rec.error.shape == rec.std.shape == (n, 15) and rec.nis.shape == (n,)
+    em = {k: float(v) for k, v in estimation_metrics(rec).items()}
+    assert all(np.isfinite(v) for v in em.values())
+    assert em["pose_updates"] == np.sum(np.arange(n) % 20 == 0)  # 5 Hz, every record
+    assert em["position_error_rms"] < 0.2 and em["velocity_error_rms"] < 0.2
+    assert 1.0 < em["nees_pose_mean"] < 30.0 and 1.0 < em["nis_mean"] < 30.0
