@@ -1,8 +1,10 @@
 """``[navigation]`` in the closed loop (rvdjax.sim.build.navigation, closed_loop, nav.navigator):
 ``filter = "ideal"`` builds no filter (today's loop, unchanged); ``"ekf"`` runs the sensors
 and the EKF, and the paper scenario docks on the filter's estimate, finite in float64 and
-float32; the boundary refuses the filter in continuous mode."""
+float32; gradients through it match central differences; the boundary refuses the filter
+in continuous mode."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,6 +14,7 @@ from rvdjax.config import ConfigError, Scenario
 from rvdjax.nav.navigator import estimation_metrics
 from rvdjax.sim import build
 from rvdjax.sim import setup as su
+from rvdjax.sim.closed_loop import simulate
 
 EKF = [
     'navigation.filter="ekf"',
@@ -53,3 +56,29 @@ def test_paper_scenario_docks_on_the_filter_estimate(dtype):
     assert em["pose_updates"] == np.sum(np.arange(n) % 20 == 0)  # 5 Hz, every record
     assert em["position_error_rms"] < 0.2 and em["velocity_error_rms"] < 0.2
     assert 1.0 < em["nees_pose_mean"] < 30.0 and 1.0 < em["nis_mean"] < 30.0
+
+
+def test_gradients_through_the_filter_in_the_loop_match_central_differences():
+    """A process-noise scale and a gain, through 50 periods of the loop with the filter."""
+    scn = Scenario().with_overrides(EKF[:3] + ["sim.horizon=0.5", 'sim.solver="euler"'])
+    sim0 = build.simulation(scn)
+    key = jax.random.key(0)
+
+    def loss(theta):
+        c, k1 = theta
+        sim = eqx.tree_at(
+            lambda s: (s.nav.model.q_twist, s.params.gains.k1),
+            sim0,
+            (sim0.nav.model.q_twist * c, k1),
+        )
+        tr = simulate(sim, key)
+        return 1e-3 * jnp.sum(tr.final_rel_position**2) + jnp.sum(tr.nav.error[:, 9:12] ** 2)
+
+    f = jax.jit(jax.value_and_grad(loss))
+    theta = jnp.asarray([1.0, 0.5])
+    _, g = f(theta)
+    assert np.all(np.isfinite(np.asarray(g)))
+    for i, (h, tol) in enumerate([(1e-3, 1e-6), (1e-5, 1e-5)]):  # measured 1e-7, 6e-7
+        e = jnp.zeros(2).at[i].set(h)
+        fd = (float(f(theta + e)[0]) - float(f(theta - e)[0])) / (2 * h)
+        assert abs(float(g[i]) - fd) < tol * abs(fd), (i, float(g[i]), fd)
