@@ -9,6 +9,9 @@ command passes through the actuators (``rvdjax.core.actuators``, C16) and is hel
 control period (``mode = "sampled"``, what flight software does) or the law is evaluated at
 every solver stage (``"continuous"``, what the paper's stability proof assumes). Sample ``k``
 draws its noise from ``fold_in(key, k)``, so a rollout is reproducible from its key alone.
+With ``navigation.filter = "ekf"`` (``Simulation.nav``, ``rvdjax.nav.navigator``) the
+controller gets the error-state EKF's estimate from the sensors instead (equations.md N1-N10);
+the filter state rides in the scan's carry beside the controller's.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from rvdjax.core.dynamics import (
 )
 from rvdjax.core.integrate import group_step
 from rvdjax.core.numerics import safe_norm
+from rvdjax.nav import navigator
 from rvdjax.soa import batch_last
 
 __all__ = [
@@ -133,6 +137,8 @@ class Simulation(eqx.Module):
             (``rvdjax.core.integrate.group_step``). Continuous: the control law is evaluated
             inside the vector field at every solver stage; the measurement noise drawn for
             the period is held over it, and the controller state advances once per period.
+        nav: the navigation filter and its sensors (``rvdjax.nav.navigator.Navigator``), or
+            ``None`` for the ideal measurement of ``noise`` (``navigation.filter``).
         checkpoint: rematerialise under reverse-mode AD (``jax.checkpoint`` on the
             per-sample step and on each block of ``save_every`` samples): a gradient stores
             one carry per block plus one per sample of the block being differentiated,
@@ -159,6 +165,7 @@ class Simulation(eqx.Module):
     substeps: int = eqx.field(static=True, default=1)
     mode: str = eqx.field(static=True, default="sampled")
     checkpoint: bool = eqx.field(static=True, default=False)
+    nav: navigator.Navigator | None = None
 
 
 class Trajectory(eqx.Module):
@@ -177,6 +184,8 @@ class Trajectory(eqx.Module):
     ``torque_chattering`` (N m/s): the total variation of the force and of the torque after
     ``chatter_start``, per second of that window. ``final_rel_position``,
     ``final_attitude_error``, ``final_rho``: the errors of ``final``; ``final_wheel_momentum``.
+    ``nav``: with the filter, what navigation did at each recorded sample
+    (``rvdjax.nav.navigator.NavRecord``, arrays ``[N, ...]``); ``None`` without.
     """
 
     t: Float[Array, " N"]
@@ -202,6 +211,7 @@ class Trajectory(eqx.Module):
     propellant: Float[Array, ""]
     force_chattering: Float[Array, ""]
     torque_chattering: Float[Array, ""]
+    nav: navigator.NavRecord | None = None
 
 
 def _dynamics(sim: Simulation, x: PlantState, t, wrench_c):
@@ -247,6 +257,14 @@ def _advance(sim: Simulation, x, t0, t1, wrench, meas_noise_key, cstate):
     return x
 
 
+def _nominal_thrusters(act: Actuators) -> Actuators:
+    """``act`` without its misalignment and scale error: what flight software knows it fires
+    (saturation and pulse-width modulation are its own logic)."""
+    eye = jnp.eye(3, dtype=act.thrust_rotation.dtype)
+    one = jnp.ones_like(act.thrust_scale)
+    return eqx.tree_at(lambda a: (a.thrust_rotation, a.thrust_scale), act, (eye, one))
+
+
 def _chaser_rate(x: PlantState) -> Float[Array, "3"]:
     """The chaser's inertial body rate ``w_c = sigma_w + R_h^T w_t`` (rad/s, chaser frame)."""
     return x.rel.sigma[:3] + x.rel.R.T @ x.target.omega
@@ -276,13 +294,19 @@ def simulate(sim: Simulation, key: Key[Array, ""]) -> Trajectory:
     zero = jnp.zeros((), dtype)
     dt = jnp.asarray(sim.dt, dtype)
     span = jnp.maximum(sim.n_steps * dt - sim.chatter_start, dt)
-    lag = sim.noise.latency
+    lag = sim.noise.latency if sim.nav is None else 0
 
     def step(carry, k):
-        x, cstate, u_prev, hw, res, buf, dv, ti, prop, tv_t, tv_f = carry
+        x, cstate, u_prev, hw, res, buf, dv, ti, prop, tv_t, tv_f, nc = carry
         t = k.astype(dtype) * dt
         kk = jax.random.fold_in(key, k)
-        meas = measure(x, sim.D, sim.noise, kk, t)
+        if sim.nav is None:
+            meas = measure(x, sim.D, sim.noise, kk, t)
+        else:  # the filter's estimate and the target's telemetry (rvdjax.nav.navigator)
+            nc, rel, tgt, nav_rec = navigator.step(
+                sim.nav, nc, x, _chaser_rate(x), k, t, dt, jax.random.fold_in(kk, 1)
+            )
+            meas = Measurement(t, error_twist(rel, sim.D), rel, tgt)
         if lag:  # use the measurement of sample k - lag; the buffer holds the last `lag`
             used = jax.tree.map(lambda b: b[0], buf)
             buf = jax.tree.map(lambda b, m: jnp.concatenate([b[1:], m[None]]), buf, meas)
@@ -292,6 +316,9 @@ def simulate(sim: Simulation, key: Key[Array, ""]) -> Trajectory:
         torque, gyro, hw_new = wheel_torque(sim.actuators, torque_c, hw, _chaser_rate(x), dt)
         u = jnp.concatenate([torque, force])
         u_plant = jnp.concatenate([torque + gyro, force]) if sim.actuators.wheels else u
+        if nc is not None:  # the filter knows the force fired: thrust() of nominal thrusters
+            f_known, _, _ = thrust(_nominal_thrusters(sim.actuators), force_c, res, dt)
+            nc = eqx.tree_at(lambda c: c.wrench, nc, jnp.concatenate([u_plant[:3], f_known]))
         x_new = _advance(sim, x, t, (k + 1).astype(dtype) * dt, u_plant, kk, cstate)
         du = jnp.abs(u - u_prev)
         late = (k > 0) & (t >= sim.chatter_start)
@@ -316,7 +343,9 @@ def simulate(sim: Simulation, key: Key[Array, ""]) -> Trajectory:
             cstate_new.ks1,
             cstate_new.ks2,
         )
-        return (x_new, cstate_new, u, hw_new, res_new, buf, dv, ti, prop, tv_t, tv_f), rec
+        if nc is not None:
+            rec = (*rec, nav_rec)
+        return (x_new, cstate_new, u, hw_new, res_new, buf, dv, ti, prop, tv_t, tv_f, nc), rec
 
     remat = (lambda f: jax.checkpoint(f, prevent_cse=False)) if sim.checkpoint else (lambda f: f)
     step_fn = remat(step)
@@ -332,13 +361,17 @@ def simulate(sim: Simulation, key: Key[Array, ""]) -> Trajectory:
         buf0 = jax.tree.map(lambda m: jnp.broadcast_to(m, (lag, *m.shape)), m0)
     n_blocks = sim.n_steps // sim.save_every
     z3 = jnp.zeros(3, dtype)
-    carry0 = (sim.x0, cstate0, jnp.zeros(6, dtype), z3, z3, buf0, zero, zero, zero, zero, zero)
-    (xf, _, _, hwf, _, _, dv, ti, prop, tv_t, tv_f), recs = jax.lax.scan(
+    nc0 = None
+    if sim.nav is not None:
+        nc0 = navigator.start(sim.nav, sim.x0, jax.random.fold_in(jax.random.fold_in(key, 0), 2))
+    carry0 = (sim.x0, cstate0, jnp.zeros(6, dtype), z3, z3, buf0, zero, zero, zero, zero, zero, nc0)
+    (xf, _, _, hwf, _, _, dv, ti, prop, tv_t, tv_f, _), recs = jax.lax.scan(
         remat(block), carry0, jnp.arange(n_blocks, dtype=jnp.int32)
     )
     final_rho = error_twist(xf.rel, sim.D)
+    nav_recs = recs[len(TRAJECTORY_FIELDS)] if sim.nav is not None else None
     return Trajectory(
-        *recs,
+        *recs[: len(TRAJECTORY_FIELDS)],
         final=xf,
         final_rho=final_rho,
         final_rel_position=port_error(xf.rel, sim.target_port, sim.chaser_port),
@@ -349,6 +382,7 @@ def simulate(sim: Simulation, key: Key[Array, ""]) -> Trajectory:
         propellant=prop,
         force_chattering=tv_f / span,
         torque_chattering=tv_t / span,
+        nav=nav_recs,
     )
 
 
