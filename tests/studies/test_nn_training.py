@@ -162,8 +162,8 @@ def test_the_three_losses_against_numpy():
     assert float(got) == pytest.approx(want, rel=1e-12)
 
 
-# a constant (zero) estimator gradient has no correlation (NumPy warns, gives NaN), and a 1 s
-# run has no tick at t >= 4 s (an empty mean)
+# a constant (zero) estimator gradient has no correlation, and a 1 s run has no tick at
+# t >= 4 s: neither may warn (NumPy does, on a NaN correlation or an empty mean)
 @pytest.mark.filterwarnings("error::RuntimeWarning")
 def test_gradient_agreement_reports_a_fresh_estimator_as_blind_to_the_gains():
     """A fresh estimator is the persistence model (its prediction does not depend on the
