@@ -118,3 +118,19 @@ class CriteriaConfig(Section):
         "captured: every capture condition holds this long (docking_time is its start)",
         range=NONNEGATIVE,
     )
+    target_success: float = field(
+        0.9973,
+        "float",
+        "",
+        "the success probability a sweep is to show (its lower confidence bound at "
+        "target_confidence at least this; 0.9973: 3 sigma); summaries say how many more runs "
+        "without a failure would show it",
+        range=Range(lo=0.0, hi=1.0),
+    )
+    target_confidence: float = field(
+        0.9,
+        "float",
+        "",
+        "confidence level of target_success (one-sided Clopper-Pearson bound)",
+        range=Range(lo=0.0, hi=1.0),
+    )

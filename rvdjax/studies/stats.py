@@ -5,7 +5,10 @@
 ``inf`` in; what a study does with a non-finite value (exclude it, count it as a failure,
 make an objective infinite) is the study's policy, stated where it reports. :func:`paired`
 summarises paired differences (common random numbers), :func:`wilson_interval` a binomial
-proportion. Plain NumPy; JSON-ready results (``None`` where undefined).
+proportion; :func:`success_lower_bound` is the one-sided Clopper-Pearson bound a sign-off
+quotes ("succeeds with probability >= p at confidence c", Hanson & Beard, NASA/TP-2010-216447)
+and :func:`runs_to_show` how many more runs without a failure would show a target. Plain
+NumPy; JSON-ready results (``None`` where undefined).
 """
 
 from __future__ import annotations
@@ -24,6 +27,11 @@ __all__ = [
     "describe_times",
     "paired",
     "wilson_interval",
+    "binomial_tail",
+    "success_lower_bound",
+    "success_upper_bound",
+    "runs_to_show",
+    "success_confidence",
 ]
 
 #: Percentiles every summary reports.
@@ -152,3 +160,145 @@ def wilson_interval(k: int, n: int, level: float = LEVEL) -> tuple[float, float]
     c = (p + z * z / (2 * n)) / den
     h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
     return (max(0.0, c - h), min(1.0, c + h))
+
+
+def _betacf(a: float, b: float, x: float) -> float:
+    """The continued fraction of the regularised incomplete beta function (modified Lentz;
+    Press et al., Numerical Recipes, 3rd ed., Sec. 6.4)."""
+    tiny = 1e-300
+    qab, qap, qam = a + b, a + 1.0, a - 1.0
+    c, d = 1.0, 1.0 - qab * x / qap
+    d = 1.0 / (d if abs(d) > tiny else tiny)
+    h = d
+    for m in range(1, 10_000):
+        m2 = 2 * m
+        for num in (m * (b - m) * x / ((qam + m2) * (a + m2)),
+                    -(a + m) * (qab + m) * x / ((a + m2) * (qap + m2))):  # fmt: skip
+            d = 1.0 + num * d
+            d = 1.0 / (d if abs(d) > tiny else tiny)
+            c = 1.0 + num / c
+            c = c if abs(c) > tiny else tiny
+            h *= d * c
+        if abs(d * c - 1.0) < 1e-16:
+            break
+    return h
+
+
+def _log_inv_beta(a: float, b: float) -> float:
+    """``log(1 / B(a, b))`` for whole ``a, b >= 1``: ``log(b prod_{i=1}^{m-1} (b + i) / i)``
+    over the smaller ``m`` of the two (with the larger as ``b``), summed exactly
+    (``math.fsum``); ``lgamma(a + b) - lgamma(a) - lgamma(b)`` loses ~1e-10 to cancellation at
+    ``b ~ 1e5``."""
+    m, b = (a, b) if a <= b else (b, a)
+    i = np.arange(1.0, m)
+    return math.log(b) + math.fsum(np.log1p(b / i))
+
+
+def _betainc(a: float, b: float, x: float) -> float:
+    """Regularised incomplete beta function ``I_x(a, b)``, ``a, b > 0``."""
+    if x <= 0.0:
+        return 0.0
+    if x >= 1.0:
+        return 1.0
+    front = math.exp(_log_inv_beta(a, b) + a * math.log(x) + b * math.log1p(-x))
+    if x < (a + 1.0) / (a + b + 2.0):
+        return front * _betacf(a, b, x) / a
+    return 1.0 - front * _betacf(b, a, 1.0 - x) / b
+
+
+def binomial_tail(k: int, n: int, p: float) -> float:
+    """``P(X >= k)`` for ``X ~ Binomial(n, p)`` (``= I_p(k, n - k + 1)``)."""
+    if k <= 0:
+        return 1.0
+    if k > n:
+        return 0.0
+    return _betainc(float(k), float(n - k + 1), p)
+
+
+def _check_counts(k: int, n: int, confidence: float) -> None:
+    if not (0 <= k <= n):
+        raise ValueError(f"successes k = {k} of n = {n}: need 0 <= k <= n")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence = {confidence}: need 0 < confidence < 1")
+
+
+def _tail_root(k: int, n: int, level: float) -> float:
+    """The ``p`` at which ``P(X >= k; n, p) = level`` (``0 < k <= n``), by bisection to the
+    last ulp (the tail increases with ``p``)."""
+    lo, hi = 0.0, 1.0
+    while True:
+        mid = 0.5 * (lo + hi)
+        if mid in (lo, hi):
+            return hi
+        if binomial_tail(k, n, mid) < level:
+            lo = mid
+        else:
+            hi = mid
+
+
+def success_lower_bound(k: int, n: int, confidence: float) -> float:
+    """One-sided Clopper-Pearson lower bound of a success probability from ``k`` successes
+    in ``n`` runs: the ``p`` at which ``P(X >= k) = 1 - confidence``, i.e. the
+    ``1 - confidence`` quantile of ``Beta(k, n - k + 1)`` (0 for ``k = 0``;
+    ``(1 - confidence)^(1/n)`` for ``k = n``)."""
+    _check_counts(k, n, confidence)
+    if k == 0:
+        return 0.0
+    if k == n:
+        return (1.0 - confidence) ** (1.0 / n)
+    return _tail_root(k, n, 1.0 - confidence)
+
+
+def success_upper_bound(k: int, n: int, confidence: float) -> float:
+    """One-sided Clopper-Pearson upper bound: the ``p`` at which ``P(X <= k) = 1 -
+    confidence``, the ``confidence`` quantile of ``Beta(k + 1, n - k)`` (1 for ``k = n``)."""
+    _check_counts(k, n, confidence)
+    if k == n:
+        return 1.0
+    return _tail_root(k + 1, n, confidence)
+
+
+def runs_to_show(k: int, n: int, target: float, confidence: float, limit: int = 10**9):
+    """The fewest further runs ``m``, all successes, after which the lower bound of
+    ``(k + m)`` of ``(n + m)`` reaches ``target`` (0 if it already does; ``None`` beyond
+    ``limit``). With no runs yet and no failure allowed: ``ceil(ln(1 - c) / ln(target))``
+    (the success-run theorem; 852 for 0.9973 at 90 %)."""
+    _check_counts(k, n, confidence)
+    if not 0.0 < target < 1.0:
+        raise ValueError(f"target = {target}: need 0 < target < 1")
+    shows = lambda m: m + n > 0 and success_lower_bound(k + m, n + m, confidence) >= target
+    if shows(0):
+        return 0
+    hi = 1
+    while not shows(hi):
+        if hi > limit:
+            return None
+        hi *= 2
+    lo = hi // 2  # shows(hi), not shows(lo): the bound grows with m
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (lo, mid) if shows(mid) else (mid, hi)
+    return hi
+
+
+def success_confidence(k: int, n: int, target: float, confidence: float) -> dict[str, Any]:
+    """What a sign-off quotes of ``k`` successes in ``n`` runs: the lower bounds at 90 and
+    95 %, the bounds at ``confidence``, whether ``target`` is shown (``lower >= target``),
+    refuted (``upper < target``) or open, and how many more runs without a failure would
+    show it."""
+    if n == 0:
+        return {"k": 0, "n": 0, "target": target, "confidence": confidence, "verdict": "no runs"}
+    lower, upper = success_lower_bound(k, n, confidence), success_upper_bound(k, n, confidence)
+    verdict = "shown" if lower >= target else "not met" if upper < target else "open"
+    return {
+        "k": k,
+        "n": n,
+        "lower_90": success_lower_bound(k, n, 0.90),
+        "lower_95": success_lower_bound(k, n, 0.95),
+        "target": target,
+        "confidence": confidence,
+        "lower": lower,
+        "upper": upper,
+        "verdict": verdict,
+        "more_runs_without_failure": runs_to_show(k, n, target, confidence),
+    }

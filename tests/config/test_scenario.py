@@ -164,6 +164,8 @@ EXPECTED_DEFAULTS = {
         capture_rate=INF,
         corridor=False,
         capture_dwell=1.0,
+        target_success=0.9973,  # 3 sigma (Hanson & Beard, NASA/TP-2010-216447)
+        target_confidence=0.9,
     ),
     "dispersion": dict(
         pose="gaussian",

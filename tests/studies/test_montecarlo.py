@@ -490,6 +490,10 @@ def test_summarize_counts_failed_rollouts_and_excludes_them():
     ]
     assert s["failure_causes"]["non-finite"] == 3 and s["failure_causes"]["diverged"] == 2
     assert sum(s["failure_causes"].values()) == n - s["n_success"]
+    # the success count's one-sided Clopper-Pearson bounds (tests/studies/test_stats.py)
+    c = s["success_confidence"]
+    assert (c["k"], c["n"], c["target"], c["confidence"]) == (s["n_success"], n, 0.9973, 0.9)
+    assert c["lower_90"] < s["success_rate"] and c["verdict"] in ("open", "not met")
     json.dumps(s, allow_nan=False)  # strict JSON
     none = montecarlo.summarize({**m, "finite": np.zeros(n, bool)}, d)
     assert none["n_failed"] == n and none["stats"]["delta_v"]["p50"] is None

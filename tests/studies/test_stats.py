@@ -1,11 +1,23 @@
 """rvdjax.studies.stats: summary statistics against scipy's t interval and Wilson interval,
 censoring of paired differences, and the counts of non-finite values."""
 
+import math
+
 import numpy as np
 import pytest
 import scipy.stats
 
-from rvdjax.studies.stats import PERCENTILES, describe, paired, wilson_interval
+from rvdjax.studies.stats import (
+    PERCENTILES,
+    binomial_tail,
+    describe,
+    paired,
+    runs_to_show,
+    success_confidence,
+    success_lower_bound,
+    success_upper_bound,
+    wilson_interval,
+)
 
 
 def test_mean_ci_agrees_with_the_t_interval_and_counts_inf():
@@ -50,3 +62,58 @@ def test_describe_matches_numpy_over_the_finite_values():
     assert one["std"] == 0.0 and one["stderr"] == 0.0
     empty = describe([])
     assert empty["n"] == 0 and empty["mean"] is None and empty["p50"] is None
+
+
+# the counts a sign-off meets: no runs of a kind, all successes, a few failures, large sweeps
+_COUNTS = [(0, 1), (1, 1), (0, 7), (7, 7), (3, 10), (49, 50), (850, 852), (990, 1000),
+           (999, 1000), (1000, 1000), (1, 1000), (500, 1000), (99_990, 100_000),
+           (2, 100_000)]  # fmt: skip
+
+
+def test_clopper_pearson_bounds_are_scipys_beta_quantiles():
+    """The one-sided lower bound is the ``1 - c`` quantile of ``Beta(k, n - k + 1)`` and the
+    upper bound the ``c`` quantile of ``Beta(k + 1, n - k)`` (scipy), to 1e-12 relative."""
+    for k, n in _COUNTS:
+        for c in (0.9, 0.95, 0.99):
+            lo = scipy.stats.beta.ppf(1 - c, k, n - k + 1) if k > 0 else 0.0
+            hi = scipy.stats.beta.ppf(c, k + 1, n - k) if k < n else 1.0
+            assert success_lower_bound(k, n, c) == pytest.approx(lo, rel=1e-12, abs=0), (k, n, c)
+            assert success_upper_bound(k, n, c) == pytest.approx(hi, rel=1e-12, abs=0), (k, n, c)
+            # the tail at the bound is 1 - c: P(X >= k; n, lower) (scipy's binomial)
+            if 0 < k < n:
+                tail = scipy.stats.binom.sf(k - 1, n, lo)
+                assert tail == pytest.approx(1 - c, rel=1e-9)
+    for k, n, p in ((3, 10, 0.2), (999, 1000, 0.995), (1, 5, 0.0), (5, 5, 1.0)):
+        assert binomial_tail(k, n, p) == pytest.approx(scipy.stats.binom.sf(k - 1, n, p), rel=1e-12)
+    with pytest.raises(ValueError, match="0 <= k <= n"):
+        success_lower_bound(3, 2, 0.9)
+    with pytest.raises(ValueError, match="0 < confidence < 1"):
+        success_lower_bound(1, 2, 1.0)
+
+
+def test_runs_to_show_a_target_is_the_success_run_theorem():
+    """With no failure, ``n = ceil(ln(1 - c) / ln p)`` runs show ``p`` at ``c`` (Hanson &
+    Beard, NASA/TP-2010-216447: 99.73 % at 90 % needs about 850), and one fewer does not;
+    after a failure, the fewest runs whose bound (scipy's) shows it."""
+    for p, c in ((0.9973, 0.9), (0.99, 0.95), (0.9, 0.9)):
+        want = math.ceil(math.log(1 - c) / math.log(p))
+        assert runs_to_show(0, 0, p, c) == want
+        assert success_lower_bound(want, want, c) >= p > success_lower_bound(want - 1, want - 1, c)
+    assert runs_to_show(0, 0, 0.9973, 0.9) == 852
+    assert runs_to_show(1000, 1000, 0.9973, 0.9) == 0  # 1000 runs without failure show it
+    # with one failure: the fewest runs N with the 10 % quantile of Beta(N - 1, 2) >= 0.9973
+    # (scipy), of which 1000 are done
+    N = next(N for N in range(852, 5000) if scipy.stats.beta.ppf(0.1, N - 1, 2) >= 0.9973)
+    assert runs_to_show(999, 1000, 0.9973, 0.9) == N - 1000 > 0
+
+
+def test_success_confidence_verdicts():
+    shown = success_confidence(1000, 1000, 0.99, 0.9)
+    assert shown["verdict"] == "shown" and shown["more_runs_without_failure"] == 0
+    assert shown["lower_90"] == pytest.approx(0.1 ** (1 / 1000), rel=1e-14)
+    assert shown["lower_95"] == pytest.approx(0.05 ** (1 / 1000), rel=1e-14)
+    refuted = success_confidence(950, 1000, 0.99, 0.9)  # upper bound ~0.96 < 0.99
+    assert refuted["verdict"] == "not met" and refuted["upper"] < 0.99
+    open_ = success_confidence(995, 1000, 0.9973, 0.9)
+    assert open_["verdict"] == "open" and open_["lower"] < 0.9973 < open_["upper"]
+    assert success_confidence(0, 0, 0.99, 0.9)["verdict"] == "no runs"

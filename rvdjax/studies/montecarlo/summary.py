@@ -4,8 +4,11 @@ A rollout is *non-finite* if any array of its trajectory (``rvdjax.sim.metrics.M
 or any final state error or integral is not finite, *diverged* if finite but its final position
 or attitude error exceeds ``criteria.diverged_*``; both are *failed*: counted, listed, and
 excluded from every statistic (never averaged in). *Docked*: final position error <
-``dock_position`` and attitude error < ``dock_attitude``; ``success_rate = n_docked / n`` over
-all rollouts. The thresholds are the scenario's ``[criteria]``. The statistics of each metric
+``dock_position`` and attitude error < ``dock_attitude``; *success*: docked, captured and (with
+``criteria.corridor``) no corridor violation; ``success_rate = n_success / n`` over all
+rollouts, with its one-sided Clopper-Pearson lower bounds and what they show of
+``criteria.target_success`` (``rvdjax.studies.stats.success_confidence``). The thresholds are
+the scenario's ``[criteria]``. The statistics of each metric
 are ``rvdjax.studies.stats.describe`` over the rollouts that did not fail; the times (which
 may be "never", ``inf``) get survival-style statistics instead
 (``rvdjax.studies.stats.describe_times``): quantiles over every rollout that did not fail with
@@ -22,7 +25,7 @@ import numpy as np
 from rvdjax.config import CriteriaConfig
 from rvdjax.io.atomic import json_value
 from rvdjax.studies.montecarlo.rollout import FINITE_KEYS, STAT_METRICS, TIME_METRICS
-from rvdjax.studies.stats import PERCENTILES, describe, describe_times
+from rvdjax.studies.stats import PERCENTILES, describe, describe_times, success_confidence
 
 __all__ = ["CLASSES", "classify", "failure_causes", "summarize", "envelope", "one_line"]
 
@@ -97,7 +100,8 @@ def summarize(
 
     Counts: ``n``, ``n_finite``, ``n_nonfinite``, ``n_diverged``, ``n_failed`` (non-finite or
     diverged), ``n_docked``, ``n_captured``, ``n_corridor_violated``, ``n_success``;
-    ``success_rate = n_success / n``; the first 100 indices of each
+    ``success_rate = n_success / n`` and ``success_confidence`` (its lower bounds at 90 and
+    95 %, and against ``criteria.target_success``); the first 100 indices of each
     failure kind; ``failure_causes``: how many rollouts failed to dock for each cause.
     ``stats[name]``: ``describe`` over the rollouts that did not fail (``n``, ``mean``, ``std``,
     ``stderr``, ``p5``, ``p50``, ``p95``, ``max``); for the times ``describe_times`` (module
@@ -126,6 +130,9 @@ def summarize(
         "n_corridor_violated": int(np.sum(cls["corridor_violated"])),
         "n_success": n_success,
         "success_rate": n_success / n if n else None,
+        "success_confidence": success_confidence(
+            n_success, n, disp.target_success, disp.target_confidence
+        ),
         "criteria": json_value(disp.to_dict()),
         "failure_causes": {
             cause: int(n)
@@ -163,9 +170,22 @@ def one_line(s: Mapping[str, Any]) -> str:
     """The sweep's summary in one line (what ``rvdjax montecarlo`` prints)."""
     st = s["stats"]["settling_time"]
     f = lambda x: "never" if x is None else f"{x:.3g} s"
+    c = s["success_confidence"]
+    bound = ""
+    if s["n"]:
+        more = c["more_runs_without_failure"]
+        more = (
+            ""
+            if c["verdict"] != "open" or more is None
+            else f", {more} more runs without a failure"
+        )
+        bound = (
+            f"; >= {100 * c['lower']:.2f} % at {100 * c['confidence']:g} % confidence, "
+            f"target {100 * c['target']:g} %: {c['verdict']}{more}"
+        )
     return (
-        f"{s['n']} rollouts, succeeded {s['n_success']} ({100 * s['success_rate']:.1f} %; "
-        f"docked {s['n_docked']}, captured {s['n_captured']}), failed "
+        f"{s['n']} rollouts, succeeded {s['n_success']} ({100 * s['success_rate']:.1f} %"
+        f"{bound}; docked {s['n_docked']}, captured {s['n_captured']}), failed "
         f"{s['n_failed']} (non-finite {s['n_nonfinite']}, diverged {s['n_diverged']}); "
         f"settling time p50 {f(st['p50'])}, p95 {f(st['p95'])} ({st['n_settled']} of "
         f"{st['n']} settled)"
