@@ -21,7 +21,11 @@ the studies, benchmarks, plots and the command line are imported on first use.
 import importlib as _importlib
 import os as _os
 
-import jax as _jax
+from rvdjax import _signals
+
+_signals.defer_early()  # a command's SIGTERM while JAX is imported: raised once it starts
+
+import jax as _jax  # noqa: E402
 
 if _os.environ.get("RVDJAX_ENABLE_X64", "1") != "0":
     _jax.config.update("jax_enable_x64", True)

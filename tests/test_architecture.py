@@ -19,6 +19,7 @@ PACKAGE = REPO / "rvdjax"
 RANK = {
     "_errors": 0,
     "_version": 0,
+    "_signals": 0,
     "io": 1,
     "soa": 1,
     "core": 2,

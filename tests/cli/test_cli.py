@@ -461,7 +461,8 @@ def test_interrupt_and_write_errors_are_one_line(capsys, monkeypatch):
 
     monkeypatch.setattr(show_config, "run", interrupted)
     rc, out, err = run(capsys, "config", "paper")
-    assert rc == 130 and err == "rvdjax config: interrupted\n"
+    assert rc == 130 and err.startswith("rvdjax config: interrupted (SIGINT); ")
+    assert err.count("\n") == 1
     monkeypatch.setattr(show_config, "run", unwritable)
     rc, out, err = run(capsys, "config", "paper")
     assert rc == 1

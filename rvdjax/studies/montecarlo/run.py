@@ -39,6 +39,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from rvdjax import _signals
 from rvdjax._version import __version__
 from rvdjax.config import Scenario
 from rvdjax.control.base import Controller
@@ -310,6 +311,7 @@ def run_montecarlo(
     chunk_wall = []  # the first includes the compile
     try:
         for c in todo:
+            _signals.raise_if_pending()  # a signal swallowed on the way (rvdjax._signals)
             lo, hi = bounds[c]
             tc = time.perf_counter()
             res = run_chunk(run, s, base_key, lo, hi, padded)

@@ -68,6 +68,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from rvdjax import _signals
 from rvdjax.config import NNConfig, Scenario, TuneConfig
 from rvdjax.control import networks
 from rvdjax.control.networks import Networks
@@ -340,6 +341,7 @@ def run(
         while state.done < units and not state.stopped:
             if max_steps is not None and session >= max_steps:
                 break
+            _signals.raise_if_pending()  # a signal swallowed on the way (rvdjax._signals)
             info = state.advance()
             session += 1
             bar.update(1)
