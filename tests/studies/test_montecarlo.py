@@ -485,7 +485,14 @@ def test_resume_after_interrupt_and_temp_files_are_never_read(run_dir, tmp_path,
         montecarlo.run_montecarlo(SCN, N, seed=SEED, chunk_size=CS, out=out, quiet=True)
     monkeypatch.setattr(os, "replace", real_replace)
     names = sorted(os.listdir(out))
-    assert names == ["chunk_00000.npz", "chunk_00001.npz", "manifest.json", "scenario.toml"]
+    assert names == [
+        ".rvdjax.lock",  # the folder's lock (rvdjax.io.lock), released: empty
+        "chunk_00000.npz",
+        "chunk_00001.npz",
+        "manifest.json",
+        "scenario.toml",
+    ]
+    assert (out / ".rvdjax.lock").read_bytes() == b""
     man = json.loads((out / "manifest.json").read_text())
     assert man["status"] == "running" and man["chunks_done"] == 2
     # plant temp files that would corrupt the result if read: a valid npz of another chunk
@@ -611,6 +618,71 @@ def test_four_devices_and_sigkill_resume(run_dir, tmp_path):
     _assert_close(_npz(killed / "results.npz"), _npz(full / "results.npz"))
 
 
+def test_two_runs_into_one_folder_one_refused_then_sigterm_and_resume(run_dir, tmp_path):
+    """Two sweeps of different seeds started into one --out at the same moment, on a slow file
+    system (every rename delayed 0.3 s): exactly one runs, the other exits 2 with one line
+    naming the holder; the runner, sent SIGTERM at once, exits 143 with one line saying how
+    to resume, and the resume here equals an uninterrupted sweep file for file."""
+    import time
+
+    out = tmp_path / "shared"
+    wrapper = textwrap.dedent(
+        """
+        import os, sys, time
+        real = os.replace
+        def slow_replace(src, dst):
+            time.sleep(0.3)
+            return real(src, dst)
+        os.replace = slow_replace
+        from rvdjax import cli
+        sys.exit(cli.main(sys.argv[1:]))
+        """
+    )
+    base = ["montecarlo", "--n", str(N), "--chunk-size", str(CS), "--quiet", "--out", str(out)]
+    base += [a for o in TINY for a in ("--set", o)]
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": REPO}
+    procs = {
+        seed: subprocess.Popen(
+            [sys.executable, "-c", wrapper, *base, "--seed", str(seed)],
+            env=env,
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for seed in (SEED, SEED + 1)
+    }
+    deadline = time.monotonic() + 300
+    while all(p.poll() is None for p in procs.values()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    loser = next(seed for seed, p in procs.items() if p.poll() is not None)
+    winner = SEED + 1 if loser == SEED else SEED
+    procs[winner].send_signal(signal.SIGTERM)
+    outs = {seed: p.communicate(timeout=120) for seed, p in procs.items()}
+    err = outs[loser][1]
+    assert procs[loser].returncode == 2 and err.count("\n") == 1, outs
+    assert err.startswith(f"rvdjax montecarlo: error: {out} is in use by pid {procs[winner].pid}")
+    assert f"seed = {winner}" in err and "choose another --out" in err
+    err = outs[winner][1]
+    assert procs[winner].returncode == 143 and err.count("\n") == 1, outs
+    assert err == (
+        f"rvdjax montecarlo: interrupted (SIGTERM); finished chunks are kept in {out}: rerun "
+        "the same command to resume\n"
+    )
+    assert not [n for n in os.listdir(out) if n.endswith(".tmp")]  # temp files removed
+    if (out / "manifest.json").exists():  # else stopped before it was written
+        man = json.loads((out / "manifest.json").read_text())
+        assert man["seed"] == winner and man["status"] == "running"
+    res = montecarlo.run_montecarlo(SCN, N, seed=winner, chunk_size=CS, out=out, quiet=True)
+    if winner == SEED:
+        ref, _ = run_dir
+        for name in ("results.npz", "envelope.npz", *[f"chunk_{c:05d}.npz" for c in range(4)]):
+            assert _sha(out / name) == _sha(ref / name), name
+    else:
+        mem = montecarlo.run_montecarlo(SCN, N, seed=winner, chunk_size=CS, quiet=True)
+        assert _assert_close(res.metrics, mem.metrics, rtol=0)
+
+
 def test_cli_subcommand(run_dir, tmp_path, capsys):
     ref, _ = run_dir
     out = tmp_path / "cli"
@@ -677,6 +749,64 @@ def test_a_changed_chunk_is_refused_on_resume(run_dir, tmp_path):
     path.unlink()  # as the message says: the chunk is recomputed, the sweep as before
     montecarlo.run_montecarlo(SCN, N, seed=SEED, chunk_size=CS, out=out, quiet=True)
     assert _sha(out / "results.npz") == _sha(ref / "results.npz")
+
+
+def test_a_finished_runs_files_are_verified_on_rerun_and_by_load_results(run_dir, tmp_path):
+    """The manifest records the sha256 of scenario.toml, results.npz, summary.json,
+    envelope.npz and rollouts.csv: a hand-edited scenario.toml (horizon 2 -> 5) or a results
+    file rewritten as a valid one is refused by a rerun and by load_results, naming the file;
+    a deleted output is rewritten from the chunks; an unfinished sweep is not loaded."""
+    import shutil
+
+    from rvdjax.studies.montecarlo import store
+
+    ref, _ = run_dir
+    man = json.loads((ref / "manifest.json").read_text())
+    assert man["files"] == {k: _sha(ref / k) for k in ("scenario.toml", *store.OUTPUT_FILES)}
+    out = tmp_path / "edited"
+    shutil.copytree(ref, out)
+    again = dict(seed=SEED, chunk_size=CS, out=out, quiet=True)
+    toml = (out / "scenario.toml").read_text()
+    assert "\nhorizon = 2.0\n" in toml
+    (out / "scenario.toml").write_text(toml.replace("\nhorizon = 2.0\n", "\nhorizon = 5.0\n"))
+    for call in (
+        lambda: montecarlo.run_montecarlo(SCN, N, **again),
+        lambda: montecarlo.load_results(out),
+    ):
+        with pytest.raises(montecarlo.MonteCarloError) as e:
+            call()
+        msg = str(e.value)
+        assert f"{out / 'scenario.toml'}: sha256 " in msg and "changed since" in msg, msg
+    (out / "scenario.toml").write_text(toml)
+    results = _npz(out / "results.npz")
+    results["delta_v"] = results["delta_v"] * 1.001
+    np.savez(out / "results.npz", **results)  # a valid file with other numbers
+    with pytest.raises(montecarlo.MonteCarloError, match="results.npz: sha256 .* changed since"):
+        montecarlo.load_results(out)
+    with pytest.raises(montecarlo.MonteCarloError, match="results.npz: .*delete it and rerun"):
+        montecarlo.run_montecarlo(SCN, N, **again)
+    shutil.copy(ref / "results.npz", out / "results.npz")
+    (out / "summary.json").write_text((out / "summary.json").read_text().replace("3", "4", 1))
+    with pytest.raises(montecarlo.MonteCarloError, match="summary.json: sha256"):
+        montecarlo.load_results(out)
+    (out / "results.npz").unlink()  # as the message says: rewritten from the chunks
+    (out / "summary.json").unlink()
+    with pytest.raises(montecarlo.MonteCarloError, match="results.npz is missing"):
+        montecarlo.load_results(out)
+    montecarlo.run_montecarlo(SCN, N, **again)
+    assert _sha(out / "results.npz") == _sha(ref / "results.npz")
+    assert montecarlo.load_results(out).n == N
+    man = json.loads((out / "manifest.json").read_text())
+    man["status"] = "running"
+    (out / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(montecarlo.MonteCarloError, match="not a finished .*status 'running'"):
+        montecarlo.load_results(out)
+    man["files"] = {}  # stopped between the manifest and scenario.toml: resumed, rewritten
+    (out / "manifest.json").write_text(json.dumps(man))
+    (out / "scenario.toml").unlink()
+    montecarlo.run_montecarlo(SCN, N, **again)
+    assert _sha(out / "scenario.toml") == _sha(ref / "scenario.toml")
+    assert montecarlo.load_results(out).scenario == SCN
 
 
 def test_rollouts_csv_is_results_npz_row_by_row(run_dir):

@@ -27,6 +27,7 @@ whatever the process or device count of the run that stored them.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -46,6 +47,7 @@ from rvdjax.control.base import Controller
 from rvdjax.control.networks import Networks
 from rvdjax.control.smc import sliding_time_bound
 from rvdjax.io.atomic import atomic_write, atomic_write_json, atomic_write_npz
+from rvdjax.io.lock import hold
 from rvdjax.plots.approach import approach_3d
 from rvdjax.plots.studies import montecarlo_figures
 from rvdjax.sim.build import CONTROLLERS, periods
@@ -277,85 +279,93 @@ def run_montecarlo(
             for c in range(n_chunks)
         ],
     }
-    memory: dict[int, dict[str, np.ndarray]] = {}
-    done: set[int] = set()
-    if outdir is not None:
-        if pidx == 0:
-            manifest = store.prepare_dir(outdir, manifest, scn_toml, cleanup=pcount == 1)
-        barrier("rvdjax.montecarlo.start")
-        if pidx != 0:
-            manifest = store.prepare_dir(outdir, manifest, scn_toml, cleanup=False)
-        for c in owned:
-            path = outdir / store.chunk_name(c)
-            if path.exists():
-                store.check_chunk_hash(path, manifest["chunks"][c])
-                store.load_chunk(path, chash, c, *bounds[c])  # verify, never trust a name
-                done.add(c)
-        if pidx == 0:
-            store.update_manifest(outdir, manifest)
-        if done:
-            log(quiet, f"montecarlo: resuming {outdir}: {len(done)}/{len(owned)} chunks done")
+    if outdir is not None and pidx == 0:
+        store.check_dir(outdir)  # refused before the lock file is made (nothing left behind)
+    with contextlib.ExitStack() as held:
+        if outdir is not None and pidx == 0:  # one owner (rvdjax.io.lock); the others join
+            what = f"rvdjax montecarlo: n = {n}, seed = {seed}, config {chash[:12]}..."
+            lock = held.enter_context(hold(outdir, what))
+            if lock.stale:
+                log(quiet, f"montecarlo: {outdir}: taking over the lock left by {lock.stale}")
+        memory: dict[int, dict[str, np.ndarray]] = {}
+        done: set[int] = set()
+        if outdir is not None:
+            if pidx == 0:
+                manifest = store.prepare_dir(outdir, manifest, scn_toml, cleanup=pcount == 1)
+            barrier("rvdjax.montecarlo.start")
+            if pidx != 0:
+                manifest = store.prepare_dir(outdir, manifest, scn_toml, cleanup=False)
+            for c in owned:
+                path = outdir / store.chunk_name(c)
+                if path.exists():
+                    store.check_chunk_hash(path, manifest["chunks"][c])
+                    store.load_chunk(path, chash, c, *bounds[c])  # verify, never trust a name
+                    done.add(c)
+            if pidx == 0:
+                store.update_manifest(outdir, manifest)
+            if done:
+                log(quiet, f"montecarlo: resuming {outdir}: {len(done)}/{len(owned)} chunks done")
 
-    todo = [c for c in owned if c not in done]
-    total = sum(bounds[c][1] - bounds[c][0] for c in owned)
-    initial = sum(bounds[c][1] - bounds[c][0] for c in done)
-    log(quiet, f"montecarlo: engine {engine} ({engine_why})")
-    run = runner(devices, engine) if todo else None
-    base_key = jax.random.key(seed)
-    s = with_band(s, base_key)  # the noise floor: the nominal rollout on the surface
-    bar = progress_bar(
-        total, initial, progress and not quiet, desc="montecarlo", unit="rollout", smoothing=0.3
-    )
-    t0 = time.perf_counter()
-    n_done = initial
-    chunk_wall = []  # the first includes the compile
-    try:
-        for c in todo:
-            _signals.raise_if_pending()  # a signal swallowed on the way (rvdjax._signals)
-            lo, hi = bounds[c]
-            tc = time.perf_counter()
-            res = run_chunk(run, s, base_key, lo, hi, padded)
-            chunk_wall.append(time.perf_counter() - tc)
-            if outdir is not None:
-                store.save_chunk(outdir / store.chunk_name(c), res, chash, c)
-                if pidx == 0:
-                    store.update_manifest(outdir, manifest)
-            else:
-                memory[c] = res
-            n_done += hi - lo
-            bar.update(hi - lo)
-            bar.set_postfix_str(f"chunk {c + 1}/{n_chunks}", refresh=False)
-            if on_chunk is not None:
-                on_chunk(c, n_done)
-    finally:
-        bar.close()
-    wall = time.perf_counter() - t0
-    computed = total - initial
-    timing = {
-        "this_session_rollouts": computed,
-        "this_session_wall_s": wall,
-        "this_session_rollouts_per_s": computed / wall if computed and wall > 0 else None,
-        "chunk_wall_s": chunk_wall,
-        "devices": [str(dv) for dv in devices],
-        "process_count": pcount,
-        "engine": engine,
-        "engine_choice": engine_why,
-    }
-    info = (s, n, seed, chunk_size, chash)
-    if outdir is None:
-        return _finalize(info, (memory[c] for c in range(n_chunks)), None, timing)
-    barrier("rvdjax.montecarlo.done")
-    if pidx == 0:
-        chunks = (
-            store.load_chunk(outdir / store.chunk_name(c), chash, c, *bounds[c])
-            for c in range(n_chunks)
+        todo = [c for c in owned if c not in done]
+        total = sum(bounds[c][1] - bounds[c][0] for c in owned)
+        initial = sum(bounds[c][1] - bounds[c][0] for c in done)
+        log(quiet, f"montecarlo: engine {engine} ({engine_why})")
+        run = runner(devices, engine) if todo else None
+        base_key = jax.random.key(seed)
+        s = with_band(s, base_key)  # the noise floor: the nominal rollout on the surface
+        bar = progress_bar(
+            total, initial, progress and not quiet, desc="montecarlo", unit="rollout", smoothing=0.3
         )
-        result = _finalize(info, chunks, outdir, timing)
-        store.update_manifest(outdir, manifest, complete=True)
-    barrier("rvdjax.montecarlo.final")
-    if pidx != 0:
-        result = load_results(outdir)
-    return result
+        t0 = time.perf_counter()
+        n_done = initial
+        chunk_wall = []  # the first includes the compile
+        try:
+            for c in todo:
+                _signals.raise_if_pending()  # a signal swallowed on the way (rvdjax._signals)
+                lo, hi = bounds[c]
+                tc = time.perf_counter()
+                res = run_chunk(run, s, base_key, lo, hi, padded)
+                chunk_wall.append(time.perf_counter() - tc)
+                if outdir is not None:
+                    store.save_chunk(outdir / store.chunk_name(c), res, chash, c)
+                    if pidx == 0:
+                        store.update_manifest(outdir, manifest)
+                else:
+                    memory[c] = res
+                n_done += hi - lo
+                bar.update(hi - lo)
+                bar.set_postfix_str(f"chunk {c + 1}/{n_chunks}", refresh=False)
+                if on_chunk is not None:
+                    on_chunk(c, n_done)
+        finally:
+            bar.close()
+        wall = time.perf_counter() - t0
+        computed = total - initial
+        timing = {
+            "this_session_rollouts": computed,
+            "this_session_wall_s": wall,
+            "this_session_rollouts_per_s": computed / wall if computed and wall > 0 else None,
+            "chunk_wall_s": chunk_wall,
+            "devices": [str(dv) for dv in devices],
+            "process_count": pcount,
+            "engine": engine,
+            "engine_choice": engine_why,
+        }
+        info = (s, n, seed, chunk_size, chash)
+        if outdir is None:
+            return _finalize(info, (memory[c] for c in range(n_chunks)), None, timing)
+        barrier("rvdjax.montecarlo.done")
+        if pidx == 0:
+            chunks = (
+                store.load_chunk(outdir / store.chunk_name(c), chash, c, *bounds[c])
+                for c in range(n_chunks)
+            )
+            result = _finalize(info, chunks, outdir, timing)
+            store.update_manifest(outdir, manifest, complete=True)
+        barrier("rvdjax.montecarlo.final")
+        if pidx != 0:
+            result = load_results(outdir)
+        return result
 
 
 def _finalize(info, chunks, outdir, timing) -> MonteCarloResult:
@@ -461,10 +471,18 @@ def plot(result: MonteCarloResult, directory: str | os.PathLike[str]) -> list[Pa
 
 
 def load_results(out: str | os.PathLike[str]) -> MonteCarloResult:
-    """Read a finished sweep's directory back (results.npz, summary.json, envelope.npz)."""
+    """Read a finished sweep's directory back (results.npz, summary.json, envelope.npz),
+    each file first checked against the sha256 ``manifest.json`` recorded (a changed one is
+    refused, naming it)."""
     out = Path(out)
     try:
         manifest = store.read_manifest(out)
+        if manifest.get("status") != "complete":
+            raise MonteCarloError(f"status {manifest.get('status')!r}: rerun it to finish")
+    except MonteCarloError as exc:
+        raise MonteCarloError(f"{out}: not a finished Monte Carlo sweep ({exc})") from None
+    store.verify_files(out, manifest)  # a changed file: refused, naming it
+    try:
         summary = json.loads((out / "summary.json").read_text("utf-8"))
         with np.load(out / "results.npz", allow_pickle=False) as z:
             metrics = {k: z[k] for k in z.files}
@@ -499,6 +517,7 @@ def load_trajectories(out: str | os.PathLike[str]) -> dict[str, np.ndarray]:
     """
     out = Path(out)
     manifest = store.read_manifest(out)
+    store.verify_files(out, manifest, missing_ok=store.OUTPUT_FILES)
     scn = Scenario.load(out / "scenario.toml")
     if not scn.dispersion.trajectory:
         raise MonteCarloError(f"{out}: no trajectories stored (dispersion.trajectory = false)")

@@ -4,9 +4,12 @@ Layout of ``out/``: ``chunk_NNNNN.npz`` per chunk (``rvdjax.io.checkpoint``: per
 arrays in rollout order, the config hash and chunk bounds in the header), each written
 atomically; ``manifest.json`` (config hash = sha256 of the resolved scenario's values, ``n``,
 ``seed``, chunk size, controller name and its fingerprint (``rvdjax.sim.setup.fingerprint``);
-the chunk list, their sha256 and the status) and ``scenario.toml``. Once complete: ``results.npz``,
-``envelope.npz``, ``summary.json`` and the plots. A directory made with another configuration
-(or a non-empty directory that is not a sweep) is an error, never overwritten.
+the chunk list, their sha256 and the status; the sha256 of ``scenario.toml`` and, once
+complete, of ``results.npz``, ``summary.json``, ``envelope.npz`` and ``rollouts.csv``, each
+verified by a rerun and by ``load_results``) and ``scenario.toml``. Once complete: those
+files and the plots. A directory made with another configuration (or a non-empty directory
+that is not a sweep) is an error, never overwritten; ``.rvdjax.lock`` is its owner's lock
+(``rvdjax.io.lock``).
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from rvdjax._errors import UserError
 from rvdjax.config import ConfigError, Scenario
 from rvdjax.io import checkpoint
 from rvdjax.io.atomic import atomic_write, atomic_write_json
+from rvdjax.io.lock import LOCK_NAME
 
 __all__ = [
     "FORMAT",
@@ -34,14 +38,20 @@ __all__ = [
     "chunk_name",
     "save_chunk",
     "load_chunk",
+    "check_dir",
     "prepare_dir",
     "update_manifest",
     "read_manifest",
     "check_chunk_hash",
+    "verify_files",
+    "OUTPUT_FILES",
     "rollouts_csv",
 ]
 
 FORMAT = "rvdjax-montecarlo"
+#: The outputs of a finished sweep whose sha256 the manifest records (with scenario.toml's):
+#: rewritten from the chunks by a rerun, so a rerun may find them missing.
+OUTPUT_FILES = ("results.npz", "summary.json", "envelope.npz", "rollouts.csv")
 FORMAT_VERSION = 3
 #: Format name of the chunk files (``rvdjax.io.checkpoint``).
 CHUNK_FORMAT = "rvdjax-montecarlo-chunk"
@@ -130,14 +140,38 @@ def _diff_text(out: Path, old: Mapping[str, Any], new: Mapping[str, Any]) -> str
     return "; ".join(diffs[:8]) + (" ..." if len(diffs) > 8 else "")
 
 
+def _stray(out: Path) -> list[str]:
+    """What a folder holds besides temporary files and the run lock (``rvdjax.io.lock``)."""
+    return [
+        e
+        for e in os.listdir(out)
+        if not (e.startswith(".") and e.endswith(".tmp")) and e != LOCK_NAME
+    ]
+
+
+def check_dir(out: Path) -> None:
+    """``out`` can hold a sweep: missing, or a directory holding one (a manifest) or nothing;
+    checked before anything is written (the lock included)."""
+    if out.exists() and not out.is_dir():
+        raise MonteCarloError(f"{out} exists and is not a directory")
+    if out.is_dir() and not (out / "manifest.json").exists():
+        stray = _stray(out)
+        if stray:
+            raise MonteCarloError(
+                f"{out} is not empty and has no manifest.json (found "
+                f"{', '.join(sorted(stray)[:5])}{' ...' if len(stray) > 5 else ''}): refusing "
+                "to write into it"
+            )
+
+
 def prepare_dir(out: Path, manifest: dict, scn_toml: str, cleanup: bool) -> dict:
     """Create the sweep directory or check that it holds this configuration; returns the
     manifest in force. ``cleanup``: remove stale temporary files (single process only)."""
-    if out.exists() and not out.is_dir():
-        raise MonteCarloError(f"{out} exists and is not a directory")
+    check_dir(out)
     out.mkdir(parents=True, exist_ok=True)
     if (out / "manifest.json").exists():
         old = read_manifest(out)
+        verify_files(out, old, missing_ok=OUTPUT_FILES)
         if old.get("config_hash") != manifest["config_hash"]:
             raise MonteCarloError(
                 f"{out} holds a Monte Carlo run of another configuration (config hash "
@@ -155,6 +189,8 @@ def prepare_dir(out: Path, manifest: dict, scn_toml: str, cleanup: bool) -> dict
             )
         if old["n"] < manifest["n"]:
             old = _extend(out, old, manifest)
+        if "files" in old and "scenario.toml" not in old["files"]:  # a start interrupted
+            _write_scenario(out, old, scn_toml)
         if cleanup:
             for name in os.listdir(out):
                 if name.startswith(".") and name.endswith(".tmp"):
@@ -163,15 +199,18 @@ def prepare_dir(out: Path, manifest: dict, scn_toml: str, cleanup: bool) -> dict
                     except FileNotFoundError:  # pragma: no cover
                         pass
         return old
-    stray = [e for e in os.listdir(out) if not (e.startswith(".") and e.endswith(".tmp"))]
-    if stray:
-        raise MonteCarloError(
-            f"{out} is not empty and has no manifest.json (found {', '.join(sorted(stray)[:5])}"
-            f"{' ...' if len(stray) > 5 else ''}): refusing to write into it"
-        )
-    atomic_write(out / "scenario.toml", scn_toml.encode("utf-8"))
+    check_dir(out)
+    manifest["files"] = {}  # the manifest first: the folder is this sweep's from now on
     atomic_write_json(out / "manifest.json", manifest)
+    _write_scenario(out, manifest, scn_toml)
     return manifest
+
+
+def _write_scenario(out: Path, manifest: dict, scn_toml: str) -> None:
+    """``scenario.toml`` and its sha256 in the manifest."""
+    atomic_write(out / "scenario.toml", scn_toml.encode("utf-8"))
+    manifest["files"]["scenario.toml"] = _sha256(out / "scenario.toml")
+    atomic_write_json(out / "manifest.json", manifest)
 
 
 def _extend(out: Path, old: dict, new: dict) -> dict:
@@ -187,6 +226,8 @@ def _extend(out: Path, old: dict, new: dict) -> dict:
         elif o is not None:
             stale.append(out / o["file"])
     merged = {**new, "extended_from_n": old["n"]}
+    if "files" in old:  # the stored scenario.toml's, verified by prepare_dir
+        merged["files"] = {k: v for k, v in old["files"].items() if k == "scenario.toml"}
     atomic_write_json(out / "manifest.json", merged)
     for path in stale:
         path.unlink(missing_ok=True)
@@ -198,7 +239,7 @@ def check_chunk_hash(path: Path, entry: Mapping[str, Any]) -> None:
     want = entry.get("sha256")
     if not want or entry.get("status") != "done":
         return
-    have = hashlib.sha256(path.read_bytes()).hexdigest()
+    have = _sha256(path)
     if have != want:
         raise MonteCarloError(
             f"{path}: sha256 {have[:12]}... is not the {want[:12]}... recorded in manifest.json "
@@ -241,11 +282,52 @@ def rollouts_csv(metrics: Mapping[str, np.ndarray], seed: int, causes: list[str]
 
 
 def update_manifest(out: Path, manifest: dict, complete: bool = False) -> None:
-    """Record which chunk files exist (and their sha256 once) and the run status."""
+    """Record which chunk files exist (and their sha256 once) and the run status; once
+    ``complete``, the sha256 of the outputs (:data:`OUTPUT_FILES`), until then none (they
+    are being rewritten)."""
     for entry in manifest["chunks"]:
         if entry["status"] != "done" and (out / entry["file"]).exists():
             entry["status"] = "done"
-            entry["sha256"] = hashlib.sha256((out / entry["file"]).read_bytes()).hexdigest()
+            entry["sha256"] = _sha256(out / entry["file"])
     manifest["chunks_done"] = sum(e["status"] == "done" for e in manifest["chunks"])
     manifest["status"] = "complete" if complete else "running"
+    files = {k: v for k, v in manifest.get("files", {}).items() if k not in OUTPUT_FILES}
+    if complete:
+        files.update({k: _sha256(out / k) for k in OUTPUT_FILES if (out / k).exists()})
+    if files or "files" in manifest:
+        manifest["files"] = files
     atomic_write_json(out / "manifest.json", manifest)
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def verify_files(out: Path, manifest: Mapping[str, Any], missing_ok: tuple[str, ...] = ()) -> None:
+    """Every file whose sha256 ``manifest["files"]`` records is that file (``missing_ok``:
+    names that may be missing); else a MonteCarloError naming the file. A manifest without
+    the entry (written before rvdjax recorded it) checks nothing."""
+    for name, want in manifest.get("files", {}).items():
+        path = out / name
+        if not path.exists():
+            if name in missing_ok:
+                continue
+            raise MonteCarloError(
+                f"{path} is missing (manifest.json records it): restore it, or delete the "
+                "directory and rerun the sweep"
+            )
+        have = _sha256(path)
+        if have != want:
+            fix = (
+                "restore the file the sweep wrote, or start a new --out"
+                if name == "scenario.toml"
+                else "delete it and rerun the same command to rewrite it from the chunks"
+            )
+            raise MonteCarloError(
+                f"{path}: sha256 {have[:12]}... is not the {want[:12]}... recorded in "
+                f"manifest.json when the sweep wrote it: the file was changed since; {fix}"
+            )

@@ -54,6 +54,7 @@ standard errors, the paired per-rollout improvement, the same on the test set
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -74,6 +75,7 @@ from rvdjax.control import networks
 from rvdjax.control.networks import Networks
 from rvdjax.io import checkpoint
 from rvdjax.io.atomic import atomic_write_json
+from rvdjax.io.lock import hold
 from rvdjax.plots.studies import learning_curve
 from rvdjax.sim import build
 from rvdjax.sim.distributed import barrier
@@ -301,74 +303,79 @@ def run(
     problem_val = make_problem(scn, what, nets, record_every=1, checkpoint=False, engine=engine)
     theta0 = initial_theta(problem)
     outdir = None if out is None else Path(out)
-    if outdir is not None:
-        if outdir.exists() and not outdir.is_dir():
-            raise TuneError(f"{outdir} exists and is not a directory")
-        outdir.mkdir(parents=True, exist_ok=True)
-    fp = _fingerprint(problem, scn, method, theta0)
-    ckpt = None if outdir is None else outdir / "checkpoint.npz"
-    # multi-process: every process takes the same steps (the batch is split over the global
-    # mesh and summed), and process 0 alone writes
-    writer = ckpt is not None and jax.process_index() == 0
-    t_start = time.perf_counter()
+    if outdir is not None and outdir.exists() and not outdir.is_dir():
+        raise TuneError(f"{outdir} exists and is not a directory")
+    with contextlib.ExitStack() as held:
+        if outdir is not None and jax.process_index() == 0:  # one owner (rvdjax.io.lock)
+            lock = held.enter_context(hold(outdir, f"rvdjax tune: {what} ({method})"))
+            if lock.stale:
+                log(quiet, f"tune: {outdir}: taking over the lock left by {lock.stale}")
+        elif outdir is not None:
+            outdir.mkdir(parents=True, exist_ok=True)
+        fp = _fingerprint(problem, scn, method, theta0)
+        ckpt = None if outdir is None else outdir / "checkpoint.npz"
+        # multi-process: every process takes the same steps (the batch is split over the global
+        # mesh and summed), and process 0 alone writes
+        writer = ckpt is not None and jax.process_index() == 0
+        t_start = time.perf_counter()
 
-    if method == "gradient":
-        state = GradientRun(problem, theta0, t)
-        units = steps
-    else:
-        units = max(1, steps * t.accumulate // t.population)  # the gradient's rollouts
-        state = SearchRun(problem, theta0, t, method)
-    templates = state.templates()
-    resumed = False
-    found = ckpt is not None and ckpt.exists()
-    barrier("rvdjax.tune.start")  # every process has decided before anything is written
-    if found:
-        trees, meta = _load_checkpoint(ckpt, fp, templates)
-        state.restore(trees, meta)
-        resumed = True
-        log(quiet, f"tune: resuming {outdir}: {state.done}/{units} {state.unit}s done")
-    else:
-        v0, _ = _validate(problem_val, theta0, t.validation_seed, t.validation_rollouts)
-        state.start(v0)
+        if method == "gradient":
+            state = GradientRun(problem, theta0, t)
+            units = steps
+        else:
+            units = max(1, steps * t.accumulate // t.population)  # the gradient's rollouts
+            state = SearchRun(problem, theta0, t, method)
+        templates = state.templates()
+        resumed = False
+        found = ckpt is not None and ckpt.exists()
+        barrier("rvdjax.tune.start")  # every process has decided before anything is written
+        if found:
+            trees, meta = _load_checkpoint(ckpt, fp, templates)
+            state.restore(trees, meta)
+            resumed = True
+            log(quiet, f"tune: resuming {outdir}: {state.done}/{units} {state.unit}s done")
+        else:
+            v0, _ = _validate(problem_val, theta0, t.validation_seed, t.validation_rollouts)
+            state.start(v0)
+            if writer:
+                _save_checkpoint(ckpt, fp, state.trees(), state.meta())
+        desc = f"tune {what} ({method})"
+        bar = progress_bar(
+            units, state.done, progress and not quiet, desc=desc, unit="step", leave=False
+        )
+        session = 0
+        try:
+            while state.done < units and not state.stopped:
+                if max_steps is not None and session >= max_steps:
+                    break
+                _signals.raise_if_pending()  # a signal swallowed on the way (rvdjax._signals)
+                info = state.advance()
+                session += 1
+                bar.update(1)
+                bar.set_postfix_str(info, refresh=False)
+                last = state.done == units
+                if state.done % state.validate_every == 0 or last:
+                    v, _ = _validate(
+                        problem_val, state.current(), t.validation_seed, t.validation_rollouts
+                    )
+                    state.record_validation(v)
+                if writer and (state.done % state.checkpoint_every == 0 or last or state.stopped):
+                    _save_checkpoint(ckpt, fp, state.trees(), state.meta())
+        finally:
+            bar.close()
         if writer:
             _save_checkpoint(ckpt, fp, state.trees(), state.meta())
-    desc = f"tune {what} ({method})"
-    bar = progress_bar(
-        units, state.done, progress and not quiet, desc=desc, unit="step", leave=False
-    )
-    session = 0
-    try:
-        while state.done < units and not state.stopped:
-            if max_steps is not None and session >= max_steps:
-                break
-            _signals.raise_if_pending()  # a signal swallowed on the way (rvdjax._signals)
-            info = state.advance()
-            session += 1
-            bar.update(1)
-            bar.set_postfix_str(info, refresh=False)
-            last = state.done == units
-            if state.done % state.validate_every == 0 or last:
-                v, _ = _validate(
-                    problem_val, state.current(), t.validation_seed, t.validation_rollouts
-                )
-                state.record_validation(v)
-            if writer and (state.done % state.checkpoint_every == 0 or last or state.stopped):
-                _save_checkpoint(ckpt, fp, state.trees(), state.meta())
-    finally:
-        bar.close()
-    if writer:
-        _save_checkpoint(ckpt, fp, state.trees(), state.meta())
-    wall = time.perf_counter() - t_start
-    finished = state.done >= units or state.stopped
-    theta = state.best_theta
-    metrics = _final_metrics(
-        scn, problem, problem_val, state, theta0, theta, method, units, finished, resumed, wall
-    )
-    params = controller_params(problem_val, theta)
-    if writer:
-        _write_outputs(outdir, scn, problem, theta, metrics, state.history, plot, params)
-    barrier("rvdjax.tune.done")
-    return TuneResult(theta, params, metrics, state.history, problem, outdir)
+        wall = time.perf_counter() - t_start
+        finished = state.done >= units or state.stopped
+        theta = state.best_theta
+        metrics = _final_metrics(
+            scn, problem, problem_val, state, theta0, theta, method, units, finished, resumed, wall
+        )
+        params = controller_params(problem_val, theta)
+        if writer:
+            _write_outputs(outdir, scn, problem, theta, metrics, state.history, plot, params)
+        barrier("rvdjax.tune.done")
+        return TuneResult(theta, params, metrics, state.history, problem, outdir)
 
 
 def _paired(a: np.ndarray, b: np.ndarray) -> dict[str, Any]:
