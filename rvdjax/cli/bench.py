@@ -7,7 +7,14 @@ import json
 
 from rvdjax.bench.run import QUICK, STANDARD, format_text, run_bench
 from rvdjax.bench.workload import DEFAULT_CHUNK
-from rvdjax.cli.common import add_device_args, add_engine_arg, check_outfile, check_positive
+from rvdjax.cli.common import (
+    INT32_MAX,
+    add_device_args,
+    add_engine_arg,
+    check_outfile,
+    check_positive,
+    int_in,
+)
 from rvdjax.config import PRESETS
 from rvdjax.io.atomic import atomic_write_json
 from rvdjax.sim.devices import configure_cpu_devices
@@ -77,11 +84,13 @@ def register(sub) -> argparse.ArgumentParser:
         ),
     )
     for opt, text, kq, ks in counts:
-        p.add_argument(opt, type=int, metavar="N", help=text.format(sets(q[kq], s[ks])))
+        p.add_argument(
+            opt, type=int_in(1, INT32_MAX), metavar="N", help=text.format(sets(q[kq], s[ks]))
+        )
     p.add_argument("--no-grad", action="store_true", help="skip the gradient measurement")
     p.add_argument(
         "--chunk",
-        type=int,
+        type=int_in(0, INT32_MAX),
         default=DEFAULT_CHUNK,
         metavar="C",
         help="run each device's share of a forward batch as lax.map over vmapped chunks of C "

@@ -12,6 +12,7 @@ import tempfile
 
 from rvdjax._errors import UserError
 from rvdjax.config import PRESETS, Scenario, preset
+from rvdjax.config.schema import SEED_MAX
 from rvdjax.sim import distributed
 from rvdjax.sim.build import resolve_dtype
 from rvdjax.sim.devices import AUTO_MIN_BATCH, ENGINE_CHOICES, configure_cpu_devices
@@ -27,6 +28,9 @@ __all__ = [
     "load_scenario",
     "scenario_from_args",
     "check_dtype",
+    "int_in",
+    "SEED_TYPE",
+    "INT32_MAX",
     "check_positive",
     "check_outdir",
     "check_outfile",
@@ -80,9 +84,54 @@ def one_line(text: object) -> str:
     return " ".join(str(text).split())
 
 
+#: The longest error line printed (a message naming a huge value or key list is cut).
+MAX_ERROR_CHARS = 2000
+
+
 def error_line(prog: str, message: object) -> str:
-    """The one-line form of a user error: ``PROG: error: MESSAGE``."""
-    return f"{prog}: error: {one_line(message)}"
+    """The one-line form of a user error: ``PROG: error: MESSAGE`` (at most
+    :data:`MAX_ERROR_CHARS` characters of it)."""
+    text = one_line(message)
+    if len(text) > MAX_ERROR_CHARS:
+        text = f"{text[: MAX_ERROR_CHARS - 40]}... ({len(text)} characters)"
+    return f"{prog}: error: {text}"
+
+
+def _bound(x: int) -> str:
+    return {SEED_MAX: "2^63 - 1", INT32_MAX: "2^31 - 1"}.get(x, str(x))
+
+
+def int_in(lo: int, hi: int, note: str = ""):
+    """An argparse ``type``: an integer with ``lo <= value <= hi`` (``note``: why the bound),
+    else argparse's one-line error naming the option and the range."""
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text[:40]!r} is not an integer") from None
+        if not lo <= v <= hi:
+            shown = text if len(text) <= 40 else f"{text[:20]}... ({len(text)} digits)"
+            raise argparse.ArgumentTypeError(
+                f"{shown} is out of range: need {_bound(lo)} <= value <= {_bound(hi)}"
+                + (f" ({note})" if note else "")
+            )
+        return v
+
+    parse.__name__ = "integer"
+    return parse
+
+
+#: Most rollouts, chunks, steps and counts an option takes (32-bit indices).
+INT32_MAX = 2**31 - 1
+#: ``--seed``: what ``jax.random.key`` takes (``rvdjax.config.schema.SEED_MAX``).
+SEED_TYPE = int_in(0, SEED_MAX, "jax.random.key's 64-bit seed")
+#: Most CPU devices ``--cpu-devices`` makes (each is a thread pool of XLA's).
+MAX_CPU_DEVICES = 1024
+#: Longest ``--init-timeout`` (s): a day.
+MAX_INIT_TIMEOUT = 86_400
+#: Most processes of a job.
+MAX_PROCESSES = 65_536
 
 
 def warn(message: object) -> None:
@@ -229,7 +278,7 @@ def add_device_args(parser: argparse.ArgumentParser, processes: bool = True) -> 
     :func:`start_devices`)."""
     parser.add_argument(
         "--cpu-devices",
-        type=int,
+        type=int_in(1, MAX_CPU_DEVICES),
         default=None,
         metavar="K",
         help="expose K CPU devices to shard over (default: one per CPU core, when JAX has not "
@@ -248,14 +297,20 @@ def add_device_args(parser: argparse.ArgumentParser, processes: bool = True) -> 
         help="address of process 0, the same in every process (default: none, one process)",
     )
     g.add_argument(
-        "--num-processes", type=int, metavar="P", help="number of processes (default: none)"
+        "--num-processes",
+        type=int_in(1, MAX_PROCESSES),
+        metavar="P",
+        help="number of processes (default: none)",
     )
     g.add_argument(
-        "--process-id", type=int, metavar="I", help="this process, 0 <= I < P (default: none)"
+        "--process-id",
+        type=int_in(0, MAX_PROCESSES - 1),
+        metavar="I",
+        help="this process, 0 <= I < P (default: none)",
     )
     g.add_argument(
         "--init-timeout",
-        type=int,
+        type=int_in(1, MAX_INIT_TIMEOUT),
         default=distributed.DEFAULT_TIMEOUT,
         metavar="S",
         help="seconds to wait for every process to join",

@@ -6,10 +6,13 @@ import argparse
 import os
 
 from rvdjax.cli.common import (
+    INT32_MAX,
+    SEED_TYPE,
     CLIError,
     add_engine_arg,
     add_scenario_args,
     check_outdir,
+    int_in,
     prepare_outdir,
     scenario_from_args,
 )
@@ -60,11 +63,13 @@ def register(sub) -> argparse.ArgumentParser:
     add_scenario_args(p, "--set nn.alpha=0")
     p.add_argument(
         "--n",
-        type=int,
+        type=int_in(1, INT32_MAX),
         metavar="N",
         help=f"rollouts per controller (default 100; {QUICK_N} with --quick)",
     )
-    p.add_argument("--seed", type=int, default=0, metavar="S", help="Monte Carlo seed (default 0)")
+    p.add_argument(
+        "--seed", type=SEED_TYPE, default=0, metavar="S", help="Monte Carlo seed (default 0)"
+    )
     p.add_argument(
         "--checkpoint",
         metavar="FILE",

@@ -8,11 +8,14 @@ from pathlib import Path
 import jax
 
 from rvdjax.cli.common import (
+    INT32_MAX,
+    SEED_TYPE,
     CLIError,
     add_device_args,
     add_engine_arg,
     add_scenario_args,
     check_outdir,
+    int_in,
     scenario_from_args,
     start_devices,
 )
@@ -38,11 +41,15 @@ def register(sub) -> argparse.ArgumentParser:
     )
     add_scenario_args(p, "--set sim.horizon=10 (s)")
     p.add_argument(
-        "--n", type=int, required=True, metavar="N", help="number of rollouts (required)"
+        "--n",
+        type=int_in(1, INT32_MAX),
+        required=True,
+        metavar="N",
+        help="number of rollouts (required)",
     )
     p.add_argument(
         "--seed",
-        type=int,
+        type=SEED_TYPE,
         default=None,
         metavar="S",
         help="base seed: rollout i draws from fold_in(key(S), i) (default: sim.seed, 0 for "
@@ -63,7 +70,7 @@ def register(sub) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--chunk-size",
-        type=int,
+        type=int_in(1, INT32_MAX),
         default=256,
         metavar="C",
         help="rollouts per jitted call and per stored chunk file; bounds the memory (default "

@@ -6,6 +6,7 @@ from __future__ import annotations
 import time
 
 from rvdjax.cli.common import (
+    SEED_TYPE,
     add_scenario_args,
     check_dtype,
     check_outdir,
@@ -42,7 +43,7 @@ def register(sub) -> None:
     add_scenario_args(p, "--set sim.dt=0.001 (s) or --set controller.ks1=[1,1,1,2,2,2]")
     p.add_argument(
         "--seed",
-        type=int,
+        type=SEED_TYPE,
         metavar="N",
         help="random seed (sets sim.seed; the rollout key is jax.random.key(N); default: "
         "sim.seed of the scenario, 0 for the paper)",

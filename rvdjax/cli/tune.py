@@ -8,11 +8,13 @@ from pathlib import Path
 import jax
 
 from rvdjax.cli.common import (
+    INT32_MAX,
     CLIError,
     add_device_args,
     add_engine_arg,
     add_scenario_args,
     check_outdir,
+    int_in,
     load_scenario,
     scenario_from_args,
     start_devices,
@@ -50,7 +52,7 @@ def register(sub) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--steps",
-        type=int,
+        type=int_in(1, INT32_MAX),
         metavar="N",
         help="optimizer steps, each on tune.accumulate x tune.batch fresh rollouts (default: "
         "tune.steps, 200 for the paper, 6 with --quick)",
@@ -70,7 +72,7 @@ def register(sub) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--max-steps",
-        type=int,
+        type=int_in(0, INT32_MAX),
         metavar="K",
         help="stop after K steps in this session, rerun to resume (default: no limit)",
     )

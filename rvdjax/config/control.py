@@ -9,7 +9,7 @@ import dataclasses
 import math
 from typing import Any, ClassVar
 
-from rvdjax.config.schema import NONNEGATIVE, POSITIVE, Range, Section, field, vec3
+from rvdjax.config.schema import NONNEGATIVE, POSITIVE, SEED, Range, Section, field, vec3
 
 __all__ = ["ControllerConfig", "GuidanceConfig", "NNConfig"]
 
@@ -195,9 +195,7 @@ class NNConfig(Section):
         "dataset gains ks0 * gain_spread^U(-1, 1), per rollout and axis",
         range=Range(lo=1.0, lo_incl=True),
     )
-    seed: int = field(
-        0, "int", "", "seed of initialisation and data", range=Range(lo=0, lo_incl=True)
-    )
+    seed: int = field(0, "int", "", "seed of initialisation and data", range=SEED)
     scenario_b_position: tuple[float, ...] = vec3(
         (-30.0, 40.0, -20.0), "m", "scenario B: initial.position"
     )

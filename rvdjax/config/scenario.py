@@ -35,13 +35,16 @@ from rvdjax.config.plant import (
 from rvdjax.config.schema import (
     META,
     POSITIVE,
+    SEED,
     ConfigError,
     FieldInfo,
     Range,
     Section,
     field,
     field_info,
+    listing,
     plain,
+    short_repr,
     toml_value,
 )
 from rvdjax.config.studies import DispersionConfig, TuneConfig
@@ -100,7 +103,7 @@ class SimConfig(Section):
         "control: zero-order hold per period, or evaluated continuously",
         choices=MODES,
     )
-    seed: int = field(0, "int", "", "random seed", range=Range(lo=0, lo_incl=True))
+    seed: int = field(0, "int", "", "random seed", range=SEED)
     save_every: int = field(
         1, "int", "", "store every k-th sample in the trajectory", range=Range(lo=1, lo_incl=True)
     )
@@ -180,9 +183,9 @@ class Scenario:
         unknown = [k for k in d if k not in _SECTIONS]
         if unknown:
             raise ConfigError(
-                f"unknown section(s) {', '.join(repr(k) for k in unknown)}; "
+                f"unknown section(s) {listing([repr(k) for k in unknown])}; "
                 f"valid sections: {', '.join(_SECTIONS)}",
-                str(unknown[0]),
+                str(unknown[0])[:80],
             )
         if base is not None:
             for name, sec in d.items():
@@ -193,18 +196,17 @@ class Scenario:
 
     @classmethod
     def from_toml(cls, text: str, base: Scenario | None = None) -> Scenario:
-        """From TOML text (missing keys: ``base``'s values, default the paper's)."""
-        try:
-            d = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"invalid TOML: {exc}") from None
-        return cls.from_dict(d, base)
+        """From TOML text (missing keys: ``base``'s values, default the paper's); at most
+        :data:`MAX_TOML_BYTES` long and :data:`MAX_TOML_DEPTH` deep."""
+        return cls.from_dict(parse_toml(text), base)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str], base: Scenario | None = None) -> Scenario:
         """From a TOML file (missing keys: ``base``'s values, default the paper's)."""
         with open(path, "rb") as f:
-            data = f.read()
+            data = f.read(MAX_TOML_BYTES + 1)
+        if len(data) > MAX_TOML_BYTES:
+            raise ConfigError(f"{os.fspath(path)}: {_too_big()}")
         try:
             return cls.from_toml(data.decode("utf-8"), base)
         except UnicodeDecodeError as exc:
@@ -243,7 +245,7 @@ class Scenario:
         unknown = [k for k in sections if k not in _SECTIONS]
         if unknown:
             raise ConfigError(
-                f"unknown section(s) {', '.join(repr(k) for k in unknown)}; "
+                f"unknown section(s) {listing([repr(k) for k in unknown])}; "
                 f"valid sections: {', '.join(_SECTIONS)}",
                 unknown[0],
             )
@@ -345,15 +347,72 @@ def _check_actuators_and_guidance(s: Scenario) -> None:
         )
 
 
+#: The longest scenario TOML read (a complete scenario with comments is about 21 kB).
+MAX_TOML_BYTES = 1 << 20
+#: The deepest nesting of tables and arrays a scenario has: ``[section]``, then a key's
+#: value, a matrix at most (a list of lists).
+MAX_TOML_DEPTH = 3
+
+
+def _too_big() -> str:
+    return f"longer than {MAX_TOML_BYTES} bytes: not a scenario (one is about 21 kB)"
+
+
+def _depth_over(d: Any, limit: int) -> str | None:
+    """The dotted path of the first value of ``d`` nested deeper than ``limit`` (tables and
+    arrays), or None; iterative (no recursion limit)."""
+    stack = [(d, 0, "")]
+    while stack:
+        v, depth, where = stack.pop()
+        if isinstance(v, dict | list):
+            if depth >= limit:
+                return where or "(top)"
+            items = v.items() if isinstance(v, dict) else enumerate(v)
+            for k, x in items:
+                key = (
+                    (f"{where}.{k}" if where else str(k))
+                    if isinstance(v, dict)
+                    else f"{where}[{k}]"
+                )
+                stack.append((x, depth + 1, key))
+    return None
+
+
+def parse_toml(text: str) -> dict[str, Any]:
+    """``tomllib.loads`` of a scenario's TOML, bounded: at most :data:`MAX_TOML_BYTES` and
+    :data:`MAX_TOML_DEPTH` levels of tables and arrays (a deeper file is refused, naming
+    where, instead of Python's recursion error); a ConfigError otherwise."""
+    if len(text) > MAX_TOML_BYTES:
+        raise ConfigError(_too_big())
+    try:
+        d = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"invalid TOML: {short_repr(str(exc), 300)}") from None
+    except RecursionError:
+        raise ConfigError(
+            f"invalid TOML: nested deeper than {MAX_TOML_DEPTH} levels (a scenario's deepest "
+            "value is a matrix, a list of lists)"
+        ) from None
+    where = _depth_over(d, MAX_TOML_DEPTH + 1)
+    if where is not None:
+        raise ConfigError(
+            f"{short_repr(where, 120)}: nested deeper than {MAX_TOML_DEPTH} levels of tables "
+            "and arrays (a scenario's deepest value is a matrix in a [section])"
+        )
+    return d
+
+
 def _parse_override_value(text: str, path: str) -> Any:
     """The value of an override, parsed as TOML; a bare word (``euler``) is a string, but
     what starts like an array, table or quoted string must be valid TOML."""
     text = text.strip()
     try:
-        parsed = tomllib.loads(f"v = {text}")
-    except tomllib.TOMLDecodeError as exc:
-        if text[:1] in "[{\"'":
-            raise ConfigError(f"{path} = {text!r} is not valid TOML: {exc}", path) from None
+        parsed = parse_toml(f"v = {text}")
+    except ConfigError as exc:
+        if text[:1] in "[{\"'" or len(text) > MAX_TOML_BYTES:
+            raise ConfigError(
+                f"{path} = {short_repr(text)} is not valid TOML: {exc}", path
+            ) from None
         return text
     if set(parsed) != {"v"}:  # e.g. "1\nx = 2": not a single value
         return text

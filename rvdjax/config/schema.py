@@ -46,6 +46,11 @@ __all__ = [
     "check_above",
     "FINITE",
     "POSITIVE",
+    "SEED",
+    "SEED_MAX",
+    "INT64",
+    "listing",
+    "short_repr",
     "NONNEGATIVE",
     "INERTIA_RULE",
     "COV_RULE",
@@ -73,10 +78,29 @@ _PSD_ATOL = 1e-12  # min eigenvalue >= -_PSD_ATOL * max(1, max|cov|)
 
 
 def _num(x: float) -> str:
-    """A bound as written in a rule: 0 rather than 0.0."""
+    """A bound as written in a rule: 0 rather than 0.0, 2^63 - 1 rather than its digits."""
+    if isinstance(x, int) and x >= 2**31 and ((x + 1) & x == 0 or x & (x - 1) == 0):
+        k = x.bit_length() - (x & (x - 1) == 0)
+        return f"2^{k}" if x & (x - 1) == 0 else f"2^{k} - 1"
     if isinstance(x, float) and x.is_integer():
         return str(int(x))
     return repr(x)
+
+
+def listing(items: Sequence[Any], first: int = 5) -> str:
+    """The first ``first`` of ``items``, comma-separated, and how many more: error messages
+    stay one short line however many keys are wrong."""
+    items = list(items)
+    head = ", ".join(str(x)[:80] for x in items[:first])
+    rest = len(items) - first
+    return head + (f" and {rest} more" if rest > 0 else "")
+
+
+#: The integers a scenario holds: 64-bit (what NumPy and JAX arrays of them take).
+INT64 = (-(2**63), 2**63 - 1)
+#: The seeds ``jax.random.key`` takes (a 64-bit seed with x64 on, rvdjax's default; without
+#: x64 only the low 32 bits count).
+SEED_MAX = 2**63 - 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,6 +145,8 @@ class Range:
 FINITE = Range()
 POSITIVE = Range(lo=0.0)
 NONNEGATIVE = Range(lo=0.0, lo_incl=True)
+#: A seed: what ``jax.random.key`` takes (:data:`SEED_MAX`).
+SEED = Range(lo=0, lo_incl=True, hi=SEED_MAX, hi_incl=True)
 
 # check(value, section, path) -> None if valid, else a detail appended to the message
 Check = Callable[[Any, Any, str], "str | None"]
@@ -182,8 +208,18 @@ def diag(*d: float) -> tuple[tuple[float, ...], ...]:
 # --------------------------------------------------------------------------------------------
 
 
+def short_repr(value: Any, limit: int = 120) -> str:
+    """``repr(value)``, cut to ``limit`` characters (a value of a million entries or nested a
+    thousand deep in a message)."""
+    try:
+        text = repr(value)
+    except RecursionError:
+        text = f"<{type(value).__name__} nested too deep>"
+    return text if len(text) <= limit else f"{text[: limit - 20]}... ({len(text)} characters)"
+
+
 def _bad(path: str, value: Any, need: str, detail: str = "") -> ConfigError:
-    msg = f"{path} = {value!r} is invalid: need {need}"
+    msg = f"{path} = {short_repr(value)} is invalid: need {need}"
     if detail:
         msg += f" ({detail})"
     return ConfigError(msg, path)
@@ -215,6 +251,16 @@ def _coerce(v: Any, info: FieldInfo, path: str) -> Any:
     if k == "int":
         if isinstance(v, bool | np.bool_) or not isinstance(v, numbers.Integral):
             raise _bad(path, v, "an integer", f"got {type(v).__name__}")
+        if not INT64[0] <= int(v) <= INT64[1]:
+            name = path.rsplit(".", 1)[-1]
+            rng = info.range
+            if rng is not None and rng.hi is not None:
+                need = rng.text(name, integer=True)
+            else:
+                need = f"a 64-bit integer, -2^63 <= {name} <= 2^63 - 1" + (
+                    f", and {rng.text(name, integer=True)}" if rng is not None else ""
+                )
+            raise _bad(path, v, need)
         return int(v)
     if k == "bool":
         if not isinstance(v, bool | np.bool_):
@@ -363,9 +409,9 @@ class Section:
         unknown = [k for k in d if k not in names]
         if unknown:
             raise ConfigError(
-                f"unknown key(s) {', '.join(f'{cls.section}.{k}' for k in unknown)}; "
+                f"unknown key(s) {listing([f'{cls.section}.{k}' for k in unknown])}; "
                 f"valid keys of [{cls.section}]: {', '.join(names)}",
-                f"{cls.section}.{unknown[0]}",
+                f"{cls.section}.{str(unknown[0])[:80]}",
             )
         return cls(**d)
 

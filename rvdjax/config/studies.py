@@ -13,6 +13,7 @@ from rvdjax.config.schema import (
     FINITE,
     NONNEGATIVE,
     POSITIVE,
+    SEED,
     Range,
     Section,
     check_cov,
@@ -323,14 +324,10 @@ class TuneConfig(Section):
         "",
         "base seed of the training draws (micro-batch n uses rollouts n*batch ... "
         "(n+1)*batch-1, or with tune.antithetic n*batch/2 ... and their mirrors)",
-        range=Range(lo=0, lo_incl=True),
+        range=SEED,
     )
-    validation_seed: int = field(
-        2, "int", "", "base seed of the validation rollouts", range=Range(lo=0, lo_incl=True)
-    )
-    test_seed: int = field(
-        3, "int", "", "base seed of the held-out test rollouts", range=Range(lo=0, lo_incl=True)
-    )
+    validation_seed: int = field(2, "int", "", "base seed of the validation rollouts", range=SEED)
+    test_seed: int = field(3, "int", "", "base seed of the held-out test rollouts", range=SEED)
     baseline: str = field(
         "cmaes",
         "str",

@@ -358,12 +358,16 @@ def test_flags_resolve_in_documented_order():
         (["simulate", "--config", "{tmp}/missing.toml"], "missing.toml"),
         (["simulate", "--config", "{tmp}/bad_l1.toml"], "controller.l1"),
         (["simulate", "--config", "{tmp}/bad_syntax.toml"], "bad_syntax.toml"),
-        (["simulate", "--seed", "-1"], "sim.seed"),
+        (["simulate", "--seed", "-1"], "--seed: -1 is out of range: need 0 <= value <= 2^63 - 1"),
+        (["simulate", "--seed", str(2**64)], "--seed: 18446744073709551616 is out of range"),
+        (["simulate", "--set", f"sim.seed={2**64}"], "sim.seed = 18446744073709551616 is"),
         (["simulate", "--seed", "abc"], "--seed"),
         (["simulate", "--mode", "hold"], "--mode"),
         (["simulate", "--set", "controller.ks1=[1,2"], "is not valid TOML"),
         (["simulate", "--set", "sim.horizon=1.005"], "the nearest horizons: 1 s or 1.01 s"),
         (["simulate", "--set", "sim.save_every=7"], "sim.horizon = 20.0 is invalid"),
+        (["simulate", "--set", "sim.dt=" + "[" * 5000], "nested deeper than 3 levels"),
+        (["simulate", "--set", "sim.dt=[" + "1," * 100_000 + "]"], "sim.dt = [1, 1, 1, 1,"),
         (["config", "moon"], "moon"),
         (["frobnicate"], "frobnicate"),
     ],
@@ -389,21 +393,28 @@ def test_bad_inputs_exit_2_with_one_line(capsys, tmp_path, argv, needle):
 # Errors of the commands registered by other modules: validation only, nothing compiles.
 # (JAX is started first, so montecarlo's and bench's CPU-device setup is a no-op here.)
 COMMAND_ERRORS = [
-    (["montecarlo", "--n", "0"], "n = 0"),
-    (["montecarlo", "--n", "4", "--chunk-size", "0"], "chunk_size = 0"),
+    (["montecarlo", "--n", "0"], "--n: 0 is out of range: need 1 <= value <= 2^31 - 1"),
+    (["montecarlo", "--n", "4", "--chunk-size", "0"], "--chunk-size: 0 is out of range"),
+    (["montecarlo", "--n", "4", "--seed", str(2**64)], "--seed: 18446744073709551616 is out"),
+    (["montecarlo", "--n", "4", "--cpu-devices", "100000"], "need 1 <= value <= 1024"),
+    (["montecarlo", "--n", "4", "--init-timeout", "1" * 30], "need 1 <= value <= 86400"),
+    (["montecarlo", "--n", "4", "--num-processes", "0"], "--num-processes: 0 is out of"),
+    (["montecarlo", "--n", "4", "--process-id", "-1"], "--process-id: -1 is out of range"),
     (["montecarlo", "--n", "4", "--set", "chaser.mass=-1"], "chaser.mass = -1.0 is invalid"),
     (["montecarlo", "--n", "4", "--set", "chaser.nope=1"], "unknown key chaser.nope"),
     (["montecarlo", "--n", "4", "--config", "{tmp}/missing.toml"], "config file not found"),
-    (["montecarlo", "--n", "many"], "argument --n: invalid int value"),
-    (["tune", "--steps", "0"], "steps = 0"),
-    (["tune", "--max-steps", "-1"], "--max-steps -1"),
+    (["montecarlo", "--n", "many"], "argument --n: 'many' is not an integer"),
+    (["tune", "--steps", "0"], "--steps: 0 is out of range"),
+    (["tune", "--max-steps", "-1"], "--max-steps: -1 is out of range"),
+    (["tune", "--max-steps", str(2**64)], "--max-steps: 18446744073709551616 is out of range"),
     (["tune", "--set", "tune.batch=0"], "tune.batch = 0"),
     (["tune", "--config", "{tmp}/bad_syntax.toml"], "bad_syntax.toml: invalid TOML"),
     (["tune", "--config", "{tmp}"], "is a directory"),
     (["tune", "--what", "everything"], "argument --what: invalid choice"),
     (["compare", "--n", "1"], "--n 1 is invalid"),
     (["compare", "--set", "nn.gamma=2"], "nn.gamma = 2.0 is invalid"),
-    (["bench", "--batch", "0"], "--batch = 0"),
+    (["bench", "--batch", "0"], "--batch: 0 is out of range"),
+    (["bench", "--chunk", str(2**40)], "--chunk: 1099511627776 is out of range"),
     (["bench", "--set", "sim.solver=rk5"], "sim.solver = 'rk5' is invalid"),
 ]
 
@@ -450,6 +461,14 @@ def test_float64_without_x64_is_one_line(tmp_path):
     for line, command in zip(lines, ("simulate", "montecarlo", "tune"), strict=True):
         assert line.startswith(f"2 rvdjax {command}: error: sim.dtype = float64 needs"), line
     assert not (tmp_path / "out").exists()
+
+
+def test_error_lines_are_bounded():
+    """A message naming a huge value or list is cut to MAX_ERROR_CHARS, saying how long."""
+    line = common.error_line("rvdjax x", "bad: " + "k, " * 2_000_000)
+    assert len(line) <= common.MAX_ERROR_CHARS + len("rvdjax x: error: ")
+    assert line.endswith("... (6000004 characters)") and "\n" not in line
+    assert common.error_line("rvdjax x", "short\n  message") == "rvdjax x: error: short message"
 
 
 def test_interrupt_and_write_errors_are_one_line(capsys, monkeypatch):

@@ -384,7 +384,10 @@ BAD = [
     ("sim", "solver", 4, ["a string"]),
     ("sim", "dtype", "float16", ["one of", "'float32'"]),
     ("sim", "mode", "hybrid", ["one of", "'continuous'"]),
-    ("sim", "seed", -1, ["seed >= 0"]),
+    ("sim", "seed", -1, ["0 <= seed <= 2^63 - 1"]),
+    ("sim", "seed", 2**63, ["0 <= seed <= 2^63 - 1"]),
+    ("tune", "test_seed", 2**64, ["0 <= test_seed <= 2^63 - 1"]),
+    ("sim", "save_every", 10**30, ["-2^63 <= save_every <= 2^63 - 1"]),
     ("sim", "save_every", 0, ["save_every >= 1"]),
     ("controller", "k1", "abc", ["a number", "str"]),
     ("controller", "k1", True, ["a number", "bool"]),
@@ -890,3 +893,31 @@ def test_actuator_and_guidance_rules(overrides, needle):
     with pytest.raises(ConfigError) as e:
         Scenario.paper().with_overrides(overrides)
     assert needle in str(e.value), str(e.value)
+
+
+def test_hostile_toml_is_one_short_config_error(tmp_path):
+    """Deep nesting (Python's parser recursed 5000 deep: a RecursionError of 3000 lines),
+    huge files, huge key lists and values: each one ConfigError of a short line naming it."""
+    many = "[sim]\n" + "".join(f"k{i} = 1\n" for i in range(80_000))  # ~0.9 MB
+    cases = [
+        ("[sim]\ndt = " + "[" * 5000 + "]" * 5000, "nested deeper than 3 levels"),
+        ("[" + ".".join(["a"] * 5000) + "]\nx = 1\n", "'a.a.a.a': nested deeper than 3"),
+        ("[sim]\ndt = [[[1.0]]]\n", "'sim.dt[0][0]': nested deeper"),
+        (many, "unknown key(s) sim.k0, sim.k1, sim.k2, sim.k3, sim.k4 and 79995 more; valid"),
+        ("".join(f"[s{i}]\n" for i in range(50_000)), "'s3', 's4' and 49995 more; valid"),
+        ("[sim]\ndt = [" + ",".join(["1"] * 100_000) + "]\n", "sim.dt = [1, 1, 1,"),
+        ("# padding\n" * 200_000, "longer than 1048576 bytes"),
+    ]
+    for text, needle in cases:
+        with pytest.raises(ConfigError) as e:
+            Scenario.from_toml(text)
+        msg = str(e.value)
+        assert needle in msg and len(msg) < 400 and "\n" not in msg, msg[:500]
+    path = tmp_path / "huge.toml"
+    path.write_text("# padding\n" * 200_000)
+    with pytest.raises(ConfigError, match=r"huge.toml: longer than 1048576 bytes"):
+        Scenario.load(path)
+    for item in ["sim.dt=" + "[" * 5000, "sim.dt=" + "[" * 3000 + "]" * 3000]:
+        with pytest.raises(ConfigError) as e:
+            Scenario.paper().with_overrides([item])
+        assert "nested deeper than 3" in str(e.value) and len(str(e.value)) < 400

@@ -43,6 +43,7 @@ import numpy as np
 from rvdjax import _signals
 from rvdjax._version import __version__
 from rvdjax.config import Scenario
+from rvdjax.config.schema import SEED_MAX, short_repr
 from rvdjax.control.base import Controller
 from rvdjax.control.networks import Networks
 from rvdjax.control.smc import sliding_time_bound
@@ -112,11 +113,16 @@ class MonteCarloResult:
 
 def _check_args(n: int, seed: int, chunk_size: int) -> None:
     if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n < 2**31:
-        raise MonteCarloError(f"n = {n!r} is invalid: need an integer 1 <= n < 2^31")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise MonteCarloError(f"seed = {seed!r} is invalid: need an integer >= 0")
+        raise MonteCarloError(f"n = {short_repr(n)} is invalid: need an integer 1 <= n < 2^31")
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= SEED_MAX:
+        raise MonteCarloError(
+            f"seed = {short_repr(seed)} is invalid: need an integer 0 <= seed <= 2^63 - 1 "
+            "(jax.random.key's 64-bit seed)"
+        )
     if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
-        raise MonteCarloError(f"chunk_size = {chunk_size!r} is invalid: need an integer >= 1")
+        raise MonteCarloError(
+            f"chunk_size = {short_repr(chunk_size)} is invalid: need an integer >= 1"
+        )
 
 
 #: Most chunks a sweep may have (each is a file and a manifest entry).
