@@ -17,7 +17,7 @@ from rvdjax.cli.common import (
 )
 from rvdjax.config import PRESETS
 from rvdjax.io.atomic import atomic_write_json
-from rvdjax.sim.devices import configure_cpu_devices
+from rvdjax.sim.devices import check_platform, configure_cpu_devices
 
 __all__ = ["register", "run"]
 
@@ -84,8 +84,9 @@ def register(sub) -> argparse.ArgumentParser:
         ),
     )
     for opt, text, kq, ks in counts:
+        lo = 0 if "0: skip" in text else 1
         p.add_argument(
-            opt, type=int_in(1, INT32_MAX), metavar="N", help=text.format(sets(q[kq], s[ks]))
+            opt, type=int_in(lo, INT32_MAX), metavar="N", help=text.format(sets(q[kq], s[ks]))
         )
     p.add_argument("--no-grad", action="store_true", help="skip the gradient measurement")
     p.add_argument(
@@ -145,6 +146,7 @@ def run(args: argparse.Namespace) -> int:
     if args.out:
         check_outfile(args.out)  # before minutes of benchmarking, not after
     configure_cpu_devices(args.cpu_devices)
+    check_platform()
     result = run_bench(
         args.quick,
         dtype=args.dtype,

@@ -15,7 +15,12 @@ from rvdjax.config import PRESETS, Scenario, preset
 from rvdjax.config.schema import SEED_MAX
 from rvdjax.sim import distributed
 from rvdjax.sim.build import resolve_dtype
-from rvdjax.sim.devices import AUTO_MIN_BATCH, ENGINE_CHOICES, configure_cpu_devices
+from rvdjax.sim.devices import (
+    AUTO_MIN_BATCH,
+    ENGINE_CHOICES,
+    check_platform,
+    configure_cpu_devices,
+)
 
 __all__ = [
     "CLIError",
@@ -196,7 +201,9 @@ def scenario_from_args(args: argparse.Namespace, pre: list[str] = ()) -> Scenari
 
 
 def check_dtype(scn: Scenario) -> None:
-    """``sim.dtype`` usable in this process (float64 needs JAX's x64 mode), else a CLIError."""
+    """``sim.dtype`` usable in this process (float64 needs JAX's x64 mode), else a CLIError;
+    first JAX's platform (``check_platform``: this is the commands' first use of JAX)."""
+    check_platform()
     try:
         resolve_dtype(scn.sim.dtype)
     except ValueError as exc:
@@ -319,8 +326,11 @@ def add_device_args(parser: argparse.ArgumentParser, processes: bool = True) -> 
 
 def start_devices(args: argparse.Namespace) -> int:
     """Set up the CPU devices and join the multi-process job of :func:`add_device_args`'s
-    options, before JAX's first operation; returns the process count."""
+    options, before JAX's first operation, then start the backend (a platform that is not
+    available: one line, ``rvdjax.sim.devices.check_platform``); returns the process count."""
     configure_cpu_devices(args.cpu_devices)
-    return distributed.initialize(
+    count = distributed.initialize(
         args.coordinator, args.num_processes, args.process_id, timeout=args.init_timeout
     )
+    check_platform()
+    return count

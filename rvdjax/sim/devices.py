@@ -25,6 +25,7 @@ from rvdjax.soa import ENGINES
 
 __all__ = [
     "DeviceError",
+    "check_platform",
     "configure_cpu_devices",
     "batch_shardings",
     "padded_size",
@@ -67,6 +68,40 @@ def configure_cpu_devices(k: int | None = None) -> None:
             raise DeviceError(
                 f"--cpu-devices {k}: JAX already started with {have} CPU devices"
             ) from None
+
+
+def _usable_platforms(failed: set[str]) -> list[str]:
+    """The platforms this JAX has a backend for that may start here: the CPU always, an
+    accelerator whose plugin (or ``libtpu``) is installed and that did not just fail."""
+    import importlib.util
+
+    from jax._src import xla_bridge
+
+    names = ["cpu"]
+    for name in getattr(xla_bridge, "_backend_factories", {}):
+        if name == "cpu" or name in failed:
+            continue
+        if name == "tpu" and importlib.util.find_spec("libtpu") is None:
+            continue
+        names.append(name)
+    return names
+
+
+def check_platform() -> list[Any]:
+    """JAX's devices, starting its backend; a requested platform (``JAX_PLATFORMS``) that is
+    not available is a :class:`DeviceError` naming it and what is available (JAX itself ends
+    in a bare ``AssertionError`` or a ``RuntimeError`` of several lines)."""
+    try:
+        return jax.devices()
+    except (RuntimeError, AssertionError, ValueError) as exc:
+        asked = os.environ.get("JAX_PLATFORMS") or jax.config.jax_platforms or ""
+        failed = {p.strip() for p in str(asked).split(",") if p.strip()}
+        why = " ".join(str(exc).split()).split(" (set JAX_PLATFORMS")[0][:200]
+        raise DeviceError(
+            f"JAX platform {asked or '(default)'!r} is not available here"
+            f"{f' ({why})' if why else ''}; available: {', '.join(_usable_platforms(failed))}; "
+            "set JAX_PLATFORMS to one of them, or unset it to let JAX choose"
+        ) from None
 
 
 def padded_size(n: int, n_devices: int) -> int:

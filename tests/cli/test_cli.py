@@ -437,6 +437,36 @@ def test_command_errors_are_one_line_with_the_command(capsys, tmp_path, argv, ne
     assert not out_dir.exists()
 
 
+def test_an_unavailable_jax_platform_is_one_line(tmp_path):
+    """JAX_PLATFORMS=cuda on a machine without CUDA (JAX: a bare AssertionError traceback):
+    every command that starts JAX names the platform and what is available, in one line."""
+    script = textwrap.dedent(
+        f"""
+        import contextlib, io, sys
+        from rvdjax import cli
+        out = ["--out", {str(tmp_path / "out")!r}]
+        for argv in (["simulate", *out], ["montecarlo", "--n", "2", *out], ["bench", "--quick"]):
+            err = io.StringIO()
+            with contextlib.redirect_stderr(err):
+                rc = cli.main(argv)
+            print(rc, err.getvalue().strip())
+        """
+    )
+    env = {**os.environ, "JAX_PLATFORMS": "cuda"}
+    p = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300
+    )
+    assert p.returncode == 0, p.stderr
+    lines = p.stdout.strip().splitlines()
+    assert len(lines) == 3, p.stdout
+    for line, command in zip(lines, ("simulate", "montecarlo", "bench"), strict=True):
+        assert line.startswith(
+            f"2 rvdjax {command}: error: JAX platform 'cuda' is not available here"
+        ), line
+        assert "; available: cpu;" in line, line
+    assert not (tmp_path / "out").exists()
+
+
 def test_float64_without_x64_is_one_line(tmp_path):
     """RVDJAX_ENABLE_X64=0 (JAX's 32-bit default) and a float64 scenario: every command that
     runs one says so in one line (a subprocess: x64 is process-wide)."""
