@@ -330,7 +330,11 @@ def start_devices(args: argparse.Namespace) -> int:
     available: one line, ``rvdjax.sim.devices.check_platform``); returns the process count."""
     configure_cpu_devices(args.cpu_devices)
     count = distributed.initialize(
-        args.coordinator, args.num_processes, args.process_id, timeout=args.init_timeout
+        args.coordinator,
+        args.num_processes,
+        args.process_id,
+        timeout=args.init_timeout,
+        prog=f"rvdjax {args.command}",
     )
     check_platform()
     return count

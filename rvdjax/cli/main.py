@@ -29,6 +29,7 @@ from collections.abc import Sequence
 from rvdjax import _signals
 from rvdjax._errors import UserError
 from rvdjax.cli.common import HelpFormatter, Parser, error_line, warn
+from rvdjax.sim import distributed
 
 __all__ = [
     "main",
@@ -119,6 +120,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             name = f"{exc.filename}: " if exc.filename else ""
             print(error_line(ctx["prog"], f"{name}{exc.strerror or exc}"), file=sys.stderr)
             return EXIT_FAILURE
+        except Exception as exc:
+            if distributed.is_peer_failure(exc):  # a collective a lost peer broke
+                distributed.lost(f"in a collective: {' '.join(str(exc).split())[:200]}")
+            raise
         except KeyboardInterrupt as exc:  # SIGINT or SIGTERM (rvdjax._signals)
             _signals.acknowledge()
             signum = getattr(exc, "signum", signal.SIGINT)

@@ -244,3 +244,40 @@ def test_killed_process_then_one_process_resume_completes(sweeps, tmp_path):
     assert 1 <= len(stored) < 16 and not (out / "results.npz").exists()
     _job([_cli(*SWEEP, "--out", str(out))], tmp_path / "resume")
     _assert_same_sweep(sweeps[0], out)
+
+
+def test_a_job_that_cannot_start_ends_in_one_line(tmp_path):
+    """Three faults at once, each a process on its own (JAX: a C++ fatal log, SIGABRT after
+    ~13 s, a segfault for a held port): process 0 whose peer never comes, process 1 whose
+    coordinator is not there (both within --init-timeout 3 s plus start-up), process 0 whose
+    port another program holds (at once). Each: exit 2, one line, nothing written."""
+
+    held = socket.socket()
+    held.bind(("127.0.0.1", 0))
+    held.listen()
+    busy = held.getsockname()[1]
+    cases = {
+        "no peer": (_free_port(), "0", "could not join the multi-process job"),
+        "no coordinator": (_free_port(), "1", "could not join the multi-process job"),
+        "port held": (busy, "0", f"port {busy} is already in use on this host"),
+    }
+    procs = {}
+    for name, (port, pid, _) in cases.items():
+        out = tmp_path / name.replace(" ", "_")
+        co = ["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", pid]
+        cmd = _cli(*SWEEP, "--out", str(out), *co, "--init-timeout", "3")
+        procs[name] = (subprocess.Popen(cmd, env=_env(), stderr=subprocess.PIPE, text=True), out)
+    t0 = time.monotonic()
+    try:
+        for name, (p, out) in procs.items():
+            err = p.communicate(timeout=120)[1]
+            assert p.returncode == 2, (name, p.returncode, err[-3000:])
+            assert err.count("\n") == 1 and cases[name][2] in err, (name, err[-3000:])
+            assert err.startswith("rvdjax montecarlo: error: "), err
+            assert not out.exists(), name
+    finally:
+        held.close()
+        for p, _ in procs.values():
+            if p.poll() is None:
+                p.kill()
+    print(f"3 faults ended in {time.monotonic() - t0:.1f} s")
