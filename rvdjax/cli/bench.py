@@ -7,10 +7,17 @@ import json
 
 from rvdjax.bench.run import QUICK, STANDARD, format_text, run_bench
 from rvdjax.bench.workload import DEFAULT_CHUNK
-from rvdjax.cli.common import add_device_args, add_engine_arg, check_outfile, check_positive
+from rvdjax.cli.common import (
+    INT32_MAX,
+    add_device_args,
+    add_engine_arg,
+    check_outfile,
+    check_positive,
+    int_in,
+)
 from rvdjax.config import PRESETS
 from rvdjax.io.atomic import atomic_write_json
-from rvdjax.sim.devices import configure_cpu_devices
+from rvdjax.sim.devices import check_platform, configure_cpu_devices
 
 __all__ = ["register", "run"]
 
@@ -77,11 +84,14 @@ def register(sub) -> argparse.ArgumentParser:
         ),
     )
     for opt, text, kq, ks in counts:
-        p.add_argument(opt, type=int, metavar="N", help=text.format(sets(q[kq], s[ks])))
+        lo = 0 if "0: skip" in text else 1
+        p.add_argument(
+            opt, type=int_in(lo, INT32_MAX), metavar="N", help=text.format(sets(q[kq], s[ks]))
+        )
     p.add_argument("--no-grad", action="store_true", help="skip the gradient measurement")
     p.add_argument(
         "--chunk",
-        type=int,
+        type=int_in(0, INT32_MAX),
         default=DEFAULT_CHUNK,
         metavar="C",
         help="run each device's share of a forward batch as lax.map over vmapped chunks of C "
@@ -136,6 +146,7 @@ def run(args: argparse.Namespace) -> int:
     if args.out:
         check_outfile(args.out)  # before minutes of benchmarking, not after
     configure_cpu_devices(args.cpu_devices)
+    check_platform()
     result = run_bench(
         args.quick,
         dtype=args.dtype,
