@@ -76,6 +76,16 @@ def register(sub) -> argparse.ArgumentParser:
         help="rollouts per jitted call and per stored chunk file; bounds the memory (default "
         "256); part of the configuration, so a resume or an extension needs the same value",
     )
+    p.add_argument(
+        "--until",
+        type=_until,
+        default=None,
+        metavar="P:C",
+        help="run the chunks in order and stop once the successes show a success probability "
+        ">= P at confidence C (the one-sided Clopper-Pearson lower bound reaches P), or show "
+        "that it is not met (the upper bound falls below P), else at --n; e.g. --until "
+        "0.9973:0.9 (summary.json: until; exit status 0 either way; one process only)",
+    )
     add_engine_arg(p, "chunks (per jitted call, after padding to the device count)")
     p.add_argument("--quiet", action="store_true", help="no progress bar or messages")
     p.add_argument(
@@ -92,6 +102,17 @@ def register(sub) -> argparse.ArgumentParser:
         ),
     )
     return p
+
+
+def _until(text: str) -> tuple[float, float]:
+    """``"P:C"`` -> ``(P, C)``, both in (0, 1) (argparse type)."""
+    try:
+        p, c = (float(x) for x in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: need P:C, e.g. 0.9973:0.9") from None
+    if not (0 < p < 1 and 0 < c < 1):
+        raise argparse.ArgumentTypeError(f"{text!r}: need 0 < P < 1 and 0 < C < 1")
+    return p, c
 
 
 def run(args: argparse.Namespace) -> int:
@@ -115,6 +136,7 @@ def run(args: argparse.Namespace) -> int:
         nets=nets,
         quiet=args.quiet,
         engine=args.engine,
+        until=args.until,
     )
     if not args.quiet and jax.process_index() == 0:  # one summary per job
         print(one_line(res.summary))

@@ -7,6 +7,7 @@ independently rebuilt simulations, plain numpy statistics, byte comparison of fi
 """
 
 import hashlib
+import inspect
 import json
 import math
 import os
@@ -901,3 +902,38 @@ def test_sweeps_too_big_for_the_machine_are_refused_at_once(tmp_path, overrides,
     assert needle in str(e.value)
     assert time.perf_counter() - t0 < 10.0
     assert not out.exists()
+
+
+def test_until_stops_once_decided_and_resumes_at_the_same_chunk(tmp_path):
+    """--until P:C: the chunks run in order and stop before the next one once the successes
+    so far show P at confidence C (8 of 8: lower bound 0.1^(1/8) = 0.75 >= 0.7) or show it
+    is not met (0 of 8: upper bound 0.25 < 0.7); the rollouts run equal the plain sweep's
+    first rows; a rerun computes nothing and stops at the same chunk."""
+    loose = SCN.with_overrides(["criteria.dock_position=10", "criteria.dock_attitude=0.5",
+                                "criteria.diverged_position=20", "criteria.diverged_attitude=1",
+                                "criteria.capture_dwell=0"])  # fmt: skip
+    tight = SCN.with_overrides(["criteria.dock_position=1e-6", "criteria.dock_attitude=1e-6"])
+    kw = dict(seed=SEED, chunk_size=CS, quiet=True, progress=False)
+    shown = montecarlo.run_montecarlo(loose, N, until=(0.7, 0.9), **kw)
+    assert shown.n == CS and shown.summary["until"]["verdict"] == "shown"
+    plain = montecarlo.run_montecarlo(loose, N, **kw)  # no stop: all 30
+    assert plain.n == N and plain.summary["n_success"] == N
+    for k in ("final_position_error", "delta_v", "success"):
+        np.testing.assert_array_equal(shown.metrics[k], plain.metrics[k][:CS], err_msg=k)
+    out = tmp_path / "tight"
+    r = montecarlo.run_montecarlo(tight, N, until=(0.7, 0.9), out=out, **kw)
+    u = r.summary["until"]
+    assert (r.n, u["k"], u["n"], u["verdict"]) == (CS, 0, CS, "not met")
+    m = json.loads((out / "manifest.json").read_text())
+    assert (m["n"], m["n_chunks"], m["status"]) == (CS, 1, "complete")
+    calls = []
+    again = montecarlo.run_montecarlo(
+        tight, N, until=(0.7, 0.9), out=out, on_chunk=lambda c, n: calls.append(c), **kw
+    )  # noqa: E501
+    assert calls == [] and again.n == CS and montecarlo.load_results(out).n == CS
+    undecided = montecarlo.run_montecarlo(loose, 16, until=(0.99, 0.9), **kw)  # 16 of 16: 0.87
+    assert undecided.n == 16 and undecided.summary["until"]["verdict"] == "undecided at n"
+    unchecked = inspect.unwrap(montecarlo.run_montecarlo)  # its own check, past the suite's
+    for bad in ((0.7,), (1.0, 0.9), (0.7, 0.0), "0.7:0.9"):
+        with pytest.raises(montecarlo.MonteCarloError, match="until"):
+            unchecked(loose, N, until=bad, **kw)

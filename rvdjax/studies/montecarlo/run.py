@@ -59,6 +59,7 @@ from rvdjax.studies.montecarlo.summary import (
     summarize,
 )
 from rvdjax.studies.progress import log, progress_bar
+from rvdjax.studies.stats import success_confidence
 
 __all__ = [
     "MonteCarloResult",
@@ -109,6 +110,35 @@ def _check_args(n: int, seed: int, chunk_size: int) -> None:
         raise MonteCarloError(
             f"chunk_size = {short_repr(chunk_size)} is invalid: need an integer >= 1"
         )
+
+
+def _check_until(until) -> None:
+    ok = (
+        until is None
+        or isinstance(until, tuple | list)
+        and len(until) == 2
+        and all(isinstance(x, float | int) and not isinstance(x, bool) and 0 < x < 1
+                for x in until)
+    )  # fmt: skip
+    if not ok:
+        raise MonteCarloError(
+            f"until = {short_repr(until)} is invalid: need (p, c) with 0 < p < 1 and 0 < c < 1 "
+            "(a success probability and a confidence level)"
+        )
+
+
+def _successes(res: dict[str, np.ndarray], scn: Scenario) -> int:
+    """Successes among a chunk's rollouts (``summary.classify``)."""
+    return int(np.sum(classify(res, scn.criteria)["success"]))
+
+
+def _until_verdict(successes: dict[int, int], bounds, c: int, until) -> str | None:
+    """``"shown"`` or ``"not met"`` once the chunks before ``c`` decide ``until``."""
+    if c == 0:
+        return None
+    k, n = sum(successes[i] for i in range(c)), bounds[c - 1][1]
+    v = success_confidence(k, n, until[0], until[1])["verdict"]
+    return v if v in ("shown", "not met") else None
 
 
 #: Most chunks a sweep may have (each is a file and a manifest entry).
@@ -184,6 +214,7 @@ def run_montecarlo(
     devices: Sequence[Any] | None = None,
     on_chunk: Callable[[int, int], None] | None = None,
     engine: str = "auto",
+    until: tuple[float, float] | None = None,
 ) -> MonteCarloResult:
     """Run (or resume) a sweep of ``n`` rollouts (``rvdjax.studies.montecarlo``).
 
@@ -206,6 +237,12 @@ def run_montecarlo(
             values, so not part of the sweep's configuration; ``batch_last`` is faster per
             rollout on CPU for chunks of hundreds of rollouts and more, and takes longer to
             compile). The choice is logged and saved in ``summary.json``.
+        until: ``(p, c)``: run the chunks in order and stop before the next one once the
+            successes so far show a success probability ``>= p`` at confidence ``c`` (the
+            one-sided Clopper-Pearson lower bound reaches ``p``) or show it is not met (the
+            upper bound is below ``p``); else all ``n``. The sweep is then one of the
+            rollouts run (``summary.json``: ``until``); a rerun resumes and stops at the same
+            chunk, a larger ``n`` can only add chunks. One process only.
 
     Returns:
         a :class:`MonteCarloResult` (on multi-host runs, every process gets it after the
@@ -230,6 +267,7 @@ def run_montecarlo(
     runs as many rollouts per chunk, to rounding (~1e-10 relative) otherwise.
     """
     _check_args(n, seed, chunk_size)
+    _check_until(until)
     s = as_setup(scn, controller, nets=nets)
     scn, name, fp = s.scenario, s.controller, s.fingerprint
     devices = list(jax.local_devices() if devices is None else devices)
@@ -243,6 +281,11 @@ def run_montecarlo(
         pidx, pcount = 0, 1
     # process p of P owns the chunks k % P == p and runs them on its local devices
     # (jax.local_devices(): no cross-host collectives inside a chunk)
+    if until is not None and pcount > 1:
+        raise MonteCarloError(
+            "until runs the chunks in order in one process: run it without a multi-process "
+            "job (or give a fixed --n)"
+        )
     owned = [c for c in range(n_chunks) if c % pcount == pidx]
     bounds = {c: (c * chunk_size, min(n, (c + 1) * chunk_size)) for c in range(n_chunks)}
 
@@ -283,6 +326,7 @@ def run_montecarlo(
                 log(quiet, f"montecarlo: {outdir}: taking over the lock left by {lock.stale}")
         memory: dict[int, dict[str, np.ndarray]] = {}
         done: set[int] = set()
+        successes: dict[int, int] = {}  # per chunk, for until
         if outdir is not None:
             if pidx == 0:
                 manifest = store.prepare_dir(outdir, manifest, scn_toml, cleanup=pcount == 1)
@@ -293,7 +337,8 @@ def run_montecarlo(
                 path = outdir / store.chunk_name(c)
                 if path.exists():
                     store.check_chunk_hash(path, manifest["chunks"][c])
-                    store.load_chunk(path, chash, c, *bounds[c])  # verify, never trust a name
+                    res = store.load_chunk(path, chash, c, *bounds[c])  # verify, never trust
+                    successes[c] = _successes(res, scn)
                     done.add(c)
             if pidx == 0:
                 store.update_manifest(outdir, manifest)
@@ -316,10 +361,15 @@ def run_montecarlo(
         try:
             for c in todo:
                 _signals.raise_if_pending()  # a signal swallowed on the way (rvdjax._signals)
+                if until is not None and not any(d > c for d in done):
+                    if _until_verdict(successes, bounds, c, until) is not None:
+                        n_chunks, n = c, bounds[c - 1][1]  # decided by the chunks before c
+                        break
                 lo, hi = bounds[c]
                 tc = time.perf_counter()
                 res = run_chunk(run, s, base_key, lo, hi, padded)
                 chunk_wall.append(time.perf_counter() - tc)
+                successes[c] = _successes(res, scn)
                 if outdir is not None:
                     store.save_chunk(outdir / store.chunk_name(c), res, chash, c)
                     if pidx == 0:
@@ -345,7 +395,18 @@ def run_montecarlo(
             "engine": engine,
             "engine_choice": engine_why,
         }
-        info = (s, n, seed, chunk_size, chash)
+        until_info = None
+        if until is not None:
+            k = sum(successes[c] for c in range(n_chunks))
+            verdict = _until_verdict(successes, bounds, n_chunks, until) or "undecided at n"
+            until_info = {"target": until[0], "confidence": until[1], "n": n, "k": k,
+                          "verdict": verdict}  # fmt: skip
+            log(quiet, f"montecarlo: until {until[0]:g} at {until[1]:g}: {verdict} after {n} "
+                       f"rollouts ({k} succeeded)")  # fmt: skip
+            if outdir is not None and n < manifest["n"]:  # the sweep is the chunks run
+                manifest = {**manifest, "n": n, "n_chunks": n_chunks,
+                            "chunks": manifest["chunks"][:n_chunks]}  # fmt: skip
+        info = (s, n, seed, chunk_size, chash, until_info)
         if outdir is None:
             return _finalize(info, (memory[c] for c in range(n_chunks)), None, timing)
         barrier("rvdjax.montecarlo.done")
@@ -364,7 +425,7 @@ def run_montecarlo(
 
 def _finalize(info, chunks, outdir, timing) -> MonteCarloResult:
     """Concatenate chunks (streaming), compute statistics, write results, summary and plots."""
-    s, n, seed, chunk_size, chash = info
+    s, n, seed, chunk_size, chash, until_info = info
     scn, d = s.scenario, s.dispersion
     band = np.asarray(s.band, float)
     parts: dict[str, list[np.ndarray]] = {}
@@ -400,6 +461,8 @@ def _finalize(info, chunks, outdir, timing) -> MonteCarloResult:
         "noise_floor_nominal": floor_to_host(s.floor),
         "timing": timing,
     }
+    if until_info is not None:
+        extra["until"] = until_info
     summary = summarize(metrics, scn.criteria, extra=extra)
     env = None
     if d.trajectory:
