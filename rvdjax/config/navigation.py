@@ -2,10 +2,11 @@
 
 ``filter = "ideal"`` (the default) keeps today's measurement (``[noise]``: the true state
 plus tangent-space noise, equations.md C12); ``"ekf"`` runs the sensors and the error-state
-EKF on SE(3) of ``rvdjax.nav`` (docs/equations.md N1-N10) in the closed loop, and the
+EKF on SE(3) of ``rvdjax.nav`` (docs/equations.md N1-N11) in the closed loop, and the
 controller gets the filter's estimate. The sensor defaults are the cooperative-target camera
-of issue 30 (5 Hz, 2 cm + 0.2 % of range, 0.2 deg, a 30 deg field of view) and a
-tactical-grade FOG (``rvdjax.nav.sensors.TACTICAL_GYRO``); pure Python, validated here.
+of issue 30 (5 Hz, 2 cm + 0.2 % of range, 0.2 deg, 0.1 s latency, a 30 deg field of view)
+and a tactical-grade FOG (``rvdjax.nav.sensors.TACTICAL_GYRO``), as periods of the paper's
+0.01 s loop; pure Python, validated here.
 """
 
 from __future__ import annotations
@@ -26,6 +27,11 @@ _PERIODS = Range(lo=1, hi=100000, lo_incl=True, hi_incl=True)
 _NONNEG = Range(lo=0.0, lo_incl=True)
 
 
+def _below_rate(v, obj, path):
+    r = obj.camera_rate_steps
+    return None if v < r else f"navigation.camera_rate_steps = {r!r}"
+
+
 def _vec(default, unit, doc, rng=NONNEGATIVE, size=6):
     return field(tuple(float(x) for x in default), "vector", unit, doc, size=size, range=rng)
 
@@ -41,6 +47,15 @@ class NavigationConfig(Section):
     )  # fmt: skip
     camera_rate_steps: int = field(
         20, "int", "", "pose sensor period in control periods (20 at 0.01 s: 5 Hz)", range=_PERIODS
+    )
+    camera_latency_steps: int = field(
+        10,
+        "int",
+        "",
+        "pose sensor latency in control periods (10 at 0.01 s: 0.1 s)",
+        range=Range(lo=0, hi=100000, lo_incl=True, hi_incl=True),
+        rule="below navigation.camera_rate_steps (one sample in flight)",
+        check=_below_rate,
     )
     camera_sigma0: tuple[float, ...] = _vec(
         (0.2 * _DEG,) * 3 + (0.02,) * 3,

@@ -7,7 +7,7 @@ scenario (``rvdjax.sim`` builds the pytrees and wires them into the closed loop)
   field of view, range limits, dropouts), a gyro (angle random walk, bias instability, rate
   random walk, turn-on bias), the cooperative target's telemetry (docs/equations.md N1-N3).
 * ``ekf``: the error-state EKF on SE(3) of the relative pose, the relative twist and the
-  gyro bias: propagation, Joseph-form tangent-space updates, NEES and NIS (N4-N10).
+  gyro bias: propagation, Joseph-form tangent-space updates, NEES and NIS, late samples (N4-N11).
 * ``navigator``: one control period of navigation in the closed loop (sensors, filter,
   estimate), behind ``navigation.filter = "ekf"``.
 """

@@ -8,7 +8,8 @@ chaser frame), ``sigma = sigma_hat + dsigma``, ``b = b_hat + db`` (docs/equation
 Why: no sensor measures a velocity; the filter infers the twist from poses at a few Hz, the
 commanded wrench through the nominal model, and the gyro. Propagation at the control rate
 (N5-N6), tangent-space updates in Joseph form (N7) for a pose sample (N8) and a gyro sample
-(N9); NEES and NIS (N10). ``update`` with ``valid = False`` is an exact no-op whose gradient
+(N9); NEES and NIS (N10); a pose sample that arrives late applied by Larsen's extrapolation
+(N11). ``update`` with ``valid = False`` is an exact no-op whose gradient
 is finite (a safe dummy innovation, then a ``where``). Pure functions of ``eqx.Module``s.
 """
 
@@ -18,7 +19,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import cho_solve
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Bool, Float, Int
 
 from rvdjax.core import lie
 from rvdjax.core.dynamics import (
@@ -38,11 +39,17 @@ __all__ = [
     "init",
     "twist_rate",
     "transition",
+    "predict",
     "propagate",
     "update",
     "update_pose",
     "gyro_prediction",
     "update_gyro",
+    "Delayed",
+    "no_delayed",
+    "delay_pose",
+    "delay_advance",
+    "delay_apply",
     "error_state",
     "nees",
 ]
@@ -152,6 +159,21 @@ def transition(
     return Phi, Qd, a
 
 
+def predict(
+    state: NavState,
+    Phi: Float[Array, "15 15"],
+    Qd: Float[Array, "15 15"],
+    a: Float[Array, "6"],
+    dt: Float[Array, ""],
+) -> NavState:
+    """The propagation of N6 with ``(Phi, Q_d, a)`` of :func:`transition`: ``h exp(sigma dt
+    + a dt^2 / 2)``, ``sigma + a dt``, ``P <- Phi P Phi^T + Q_d`` (symmetrised)."""
+    dt = jnp.asarray(dt, a.dtype)
+    P = _symmetric(Phi @ state.P @ Phi.T + Qd)
+    T = _retract(state.T, state.sigma * dt + a * (0.5 * dt * dt))
+    return NavState(T, state.sigma + a * dt, state.bias, P)
+
+
 def propagate(
     model: NavModel,
     state: NavState,
@@ -159,17 +181,10 @@ def propagate(
     target: TargetState | None,
     dt: Float[Array, ""],
 ) -> NavState:
-    """One control period ``dt`` (s) with the commanded wrench held (N5-N6).
-
-    Mean: ``a = f(h, sigma, phi)``, ``h <- h exp(sigma dt + a dt^2 / 2)``,
-    ``sigma <- sigma + a dt``, ``b <- b``; covariance ``P <- Phi P Phi^T + Q_d``
-    (:func:`transition`), symmetrised.
-    """
+    """One control period ``dt`` (s) with the commanded wrench held (N5-N6):
+    :func:`transition`, then :func:`predict`."""
     Phi, Qd, a = transition(model, state, wrench, target, dt)
-    dt = jnp.asarray(dt, a.dtype)
-    P = _symmetric(Phi @ state.P @ Phi.T + Qd)
-    T = _retract(state.T, state.sigma * dt + a * (0.5 * dt * dt))
-    return NavState(T, state.sigma + a * dt, state.bias, P)
+    return predict(state, Phi, Qd, a, dt)
 
 
 def update(
@@ -240,6 +255,73 @@ def update_gyro(
     pred, H = gyro_prediction(state, target_omega)
     r = jnp.where(valid, z - pred, jnp.zeros_like(pred))
     return update(state, r, H, R, valid)
+
+
+class Delayed(eqx.Module):
+    """A pose sample taken at period ``s`` and applied ``L`` periods later (N11): the
+    correction ``K r`` and ``K S K^T`` it would have made at ``s``, the transition ``M``
+    accumulated since, the periods ``left`` until it applies, ``active``, and its ``nis``."""
+
+    Kr: Float[Array, "15"]
+    KSK: Float[Array, "15 15"]
+    M: Float[Array, "15 15"]
+    left: Int[Array, ""]
+    active: Bool[Array, ""]
+    nis: Float[Array, ""]
+
+
+def no_delayed(dtype) -> Delayed:
+    """Nothing pending."""
+    z = jnp.zeros((N, N), dtype)
+    return Delayed(
+        z[0], z, jnp.eye(N, dtype=dtype), jnp.zeros((), jnp.int32), jnp.zeros((), bool), z[0, 0]
+    )
+
+
+def delay_pose(
+    state: NavState,
+    z: Float[Array, "4 4"],
+    R: Float[Array, "6 6"],
+    valid: Bool[Array, ""],
+    latency: int,
+) -> Delayed:
+    """The update of :func:`update_pose` at the sample's time, held for ``latency`` periods
+    (N11); a safe dummy innovation when not ``valid``, as there."""
+    dtype = state.sigma.dtype
+    z_safe = jnp.where(valid, z, state.T)
+    r = lie.log(lie.inverse(state.T) @ z_safe)
+    H = jnp.concatenate([jnp.eye(6, dtype=dtype), jnp.zeros((6, 9), dtype)], axis=1)
+    R = jnp.asarray(R, dtype)
+    S = _symmetric(H @ state.P @ H.T + R)
+    L = jnp.linalg.cholesky(S)
+    K = cho_solve((L, True), H @ state.P).T
+    nis = r @ cho_solve((L, True), r)
+    return Delayed(
+        K @ r,
+        K @ S @ K.T,
+        jnp.eye(N, dtype=dtype),
+        jnp.asarray(latency, jnp.int32),
+        valid,
+        jnp.where(valid, nis, jnp.zeros_like(nis)),
+    )
+
+
+def delay_advance(d: Delayed, Phi: Float[Array, "15 15"]) -> Delayed:
+    """One period of the lag: ``M <- Phi M``, one period fewer to wait."""
+    return Delayed(d.Kr, d.KSK, Phi @ d.M, d.left - 1, d.active, d.nis)
+
+
+def delay_apply(state: NavState, d: Delayed) -> tuple[NavState, Delayed, Float[Array, ""]]:
+    """Apply a pending sample whose lag is over (N11, Larsen's extrapolation):
+    ``dx = M K r`` injected as in N7, ``P <- P - M K S K^T M^T`` (symmetrised). Returns
+    ``(state, pending, NIS)`` (NIS 0 when nothing applied); otherwise an exact no-op."""
+    now = d.active & (d.left <= 0)
+    dx = d.M @ d.Kr
+    P = _symmetric(state.P - d.M @ d.KSK @ d.M.T)
+    new = NavState(_retract(state.T, dx[:6]), state.sigma + dx[6:12], state.bias + dx[12:], P)
+    out = jax.tree.map(lambda a, b: jnp.where(now, a, b), new, state)
+    left = Delayed(d.Kr, d.KSK, d.M, d.left, d.active & ~now, d.nis)
+    return out, left, jnp.where(now, d.nis, jnp.zeros_like(d.nis))
 
 
 def error_state(

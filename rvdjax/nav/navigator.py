@@ -5,8 +5,9 @@ at period ``k`` the filter is propagated over the last period with the wrench co
 then (N5-N6), updated with the gyro (N2, N9) and, when a pose sample is valid, with the
 camera (N1, N8), and the controller gets ``(h_hat, sigma_hat)`` and the target's telemetry
 (N3) in place of the truth. The carry (filter state, gyro bias processes, wrench) sits
-beside the controller's in the scan. Pose-sensor latency is not modelled here yet (the
-sample is used at its time of validity). Pure functions of ``equinox.Module``s.
+beside the controller's in the scan. A pose sample with a latency of ``L`` periods is
+applied ``L`` periods after it was taken, by Larsen's extrapolation (N11; ``L`` below the
+camera's period, so one sample at most is in flight). Pure functions of ``equinox.Module``s.
 """
 
 from __future__ import annotations
@@ -37,11 +38,13 @@ class Navigator(eqx.Module):
 
 class NavCarry(eqx.Module):
     """What navigation carries from one period to the next: the filter state, the gyro's
-    bias processes and the wrench commanded over the period that ends (N m, N)."""
+    bias processes, the wrench commanded over the period that ends (N m, N) and the pose
+    sample in flight (``None`` without latency)."""
 
     filter: ekf.NavState
     gyro: sensors.GyroState
     wrench: Float[Array, "6"]
+    pending: ekf.Delayed | None = None
 
 
 class NavRecord(eqx.Module):
@@ -49,7 +52,8 @@ class NavRecord(eqx.Module):
     ``error`` ``[15]`` the true error ``[dxi; dsigma; db]`` of the estimate (N4, after the
     updates), ``std`` ``[15]`` the filter's 1-sigma ``sqrt(diag P)``, ``nees_pose`` and
     ``nees_twist`` (6 dof each, N10), ``nis`` of the pose update (0 without one) and
-    ``pose_valid`` (a pose sample was used)."""
+    ``pose_valid`` (a pose sample was used at this period: taken now, or landed now when
+    late)."""
 
     error: Float[Array, "15"]
     std: Float[Array, "15"]
@@ -66,7 +70,8 @@ def start(nav: Navigator, x0: PlantState, key: Key[Array, ""]) -> NavCarry:
     e = nav.initial_std * jax.random.normal(key, (ekf.N,), dtype)
     T = x0.rel.pose() @ lie.exp(-e[:6])
     state = ekf.init(T, x0.rel.sigma - e[6:12], jnp.zeros(3, dtype), jnp.diag(nav.initial_std**2))
-    return NavCarry(state, sensors.gyro_init(nav.gyro), jnp.zeros(6, dtype))
+    pending = ekf.no_delayed(dtype) if nav.camera.latency else None
+    return NavCarry(state, sensors.gyro_init(nav.gyro), jnp.zeros(6, dtype), pending)
 
 
 def step(
@@ -84,8 +89,10 @@ def step(
     ``carry.wrench`` to the wrench it commands next."""
     k_tgt, k_gyro, k_cam = jax.random.split(key, 3)
     target = sensors.measure_target(nav.link, x.target, k_tgt)
-    moved = ekf.propagate(nav.model, carry.filter, carry.wrench, target, dt)
+    Phi, Qd, a = ekf.transition(nav.model, carry.filter, carry.wrench, target, dt)
+    moved = ekf.predict(carry.filter, Phi, Qd, a, dt)
     state = jax.tree.map(lambda a, b: jnp.where(k > 0, a, b), moved, carry.filter)
+    pending = carry.pending
     z, g_ok, gyro_state = sensors.measure_gyro(nav.gyro, carry.gyro, omega_c, k, dt, k_gyro)
     Rg = sensors.gyro_variance(nav.gyro, dt) * jnp.eye(3, dtype=z.dtype)
     state, _ = ekf.update_gyro(state, z, target.omega, Rg, g_ok)
@@ -93,7 +100,16 @@ def step(
     rng = safe_norm(lie.translation(sensors.marker_pose(nav.camera, state.T)))  # estimated
     R = sensors.relative_covariance(nav.camera, sensors.pose_covariance(nav.camera, rng))
     hz = sensors.relative_pose(nav.camera, sample.T)
-    state, nis = ekf.update_pose(state, hz, R, sample.valid)
+    if pending is None:
+        state, nis = ekf.update_pose(state, hz, R, sample.valid)
+        used = sample.valid
+    else:  # the sample in flight lands, then this one leaves (N11)
+        advanced = ekf.delay_advance(pending, Phi)
+        pending = jax.tree.map(lambda a, b: jnp.where(k > 0, a, b), advanced, pending)
+        used = pending.active & (pending.left <= 0)
+        state, pending, nis = ekf.delay_apply(state, pending)
+        new = ekf.delay_pose(state, hz, R, sample.valid, nav.camera.latency)
+        pending = jax.tree.map(lambda a, b: jnp.where(sample.valid, a, b), new, pending)
     est = RelativeState(state.T[:3, :3], state.T[:3, 3], state.sigma)
     bias = sensors.gyro_bias(nav.gyro, carry.gyro)  # the bias of this period's sample
     e = ekf.error_state(state, x.rel.pose(), x.rel.sigma, bias)
@@ -104,9 +120,9 @@ def step(
         ekf.nees(e[:6], P[:6, :6]),
         ekf.nees(e[6:12], P[6:12, 6:12]),
         nis,
-        sample.valid,
+        used,
     )
-    return NavCarry(state, gyro_state, carry.wrench), est, target, record
+    return NavCarry(state, gyro_state, carry.wrench, pending), est, target, record
 
 
 def estimation_metrics(rec: NavRecord) -> dict[str, Float[Array, "..."]]:

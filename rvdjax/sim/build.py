@@ -372,6 +372,7 @@ def navigation(scn: Scenario, dtype=jnp.float64) -> Navigator | None:
         dropout_prob=c(n.camera_dropout_prob),
         dropout_windows=c([n.camera_dropout_window]),
         period=n.camera_rate_steps,
+        latency=n.camera_latency_steps,
     )
     gyro = sensors.Gyro(
         arw=c(n.gyro_arw * deg / math.sqrt(hour)),

@@ -20,7 +20,7 @@ measurement of sample ``k - L`` (of sample 0 while ``k < L``).
 
 Navigation (``navigation.filter = "ekf"``: ``Simulation.nav``, ``rvdjax.nav.navigator``):
 in place of that measurement the controller gets the error-state EKF's estimate of ``h`` and
-``sigma`` from the sensors, and the target's telemetry (docs/equations.md N1-N10); the filter
+``sigma`` from the sensors, and the target's telemetry (docs/equations.md N1-N11); the filter
 state rides in the scan's carry beside the controller's, propagated with the wrench of the
 period before as flight software knows it: the force the thrusters were commanded to fire
 (saturated, pulse-width modulated; not their misalignment or scale error) and the torque of

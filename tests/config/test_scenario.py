@@ -145,6 +145,7 @@ EXPECTED_DEFAULTS = {
     "navigation": dict(
         filter="ideal",
         camera_rate_steps=20,
+        camera_latency_steps=10,
         camera_sigma0=(0.2 * math.pi / 180,) * 3 + (0.02,) * 3,
         camera_sigma_per_m=(0.0,) * 3 + (0.002,) * 3,
         camera_bias=(0.0,) * 6,

@@ -128,6 +128,73 @@ def test_oracle_linear_gaussian_equals_a_numpy_kalman_filter():
     assert worst < 1e-9
 
 
+LAG, EVERY_LAG = 3, 5
+
+
+@jax.jit
+def _delayed_run(model, s0, forces, zs, Rm, valid):
+    tgt = _target(jnp.float64)
+    zero3 = jnp.zeros(3)
+
+    def step(carry, inp):
+        s, d = carry
+        f, z, v = inp
+        Phi, Qd, a = ekf.transition(model, s, jnp.concatenate([zero3, f]), tgt, DT)
+        s = ekf.predict(s, Phi, Qd, a, DT)
+        s, d, _ = ekf.delay_apply(s, ekf.delay_advance(d, Phi))
+        zT = lie.from_rotation_translation(jnp.eye(3), z)
+        d_new = ekf.delay_pose(s, zT, Rm, v, LAG)
+        d = jax.tree.map(lambda a, b: jnp.where(v, a, b), d_new, d)
+        return (s, d), (s.T, s.sigma, s.P)
+
+    return jax.lax.scan(step, (s0, ekf.no_delayed(jnp.float64)), (forces, zs, valid))[1]
+
+
+def test_delayed_pose_sample_equals_a_kalman_filter_that_goes_back_in_time():
+    """Larsen's extrapolation (N11) is exact for a linear system without other samples in
+    the lag: against a NumPy KF that, when a sample arrives LAG periods late, goes back to
+    its time, updates, and propagates forward again."""
+    rng = np.random.default_rng(1)
+    q, m = 2e-3, 100.0
+    A = rng.normal(size=(6, 6))
+    P0 = A @ A.T / 6 + 0.1 * np.eye(6)
+    Rp = 1e-3 * np.eye(3) + np.diag([1e-3, 2e-3, 3e-3])
+    x0 = np.r_[1.0, -2.0, 3.0, 0.1, 0.2, -0.3]
+    forces = rng.normal(size=(N_ORACLE, 3))
+    zs = x0[:3] + rng.normal(size=(N_ORACLE, 3))
+    valid = np.arange(N_ORACLE) % EVERY_LAG == 1
+    P15 = np.zeros((15, 15))
+    P15[np.ix_(TRANS, TRANS)] = P0
+    Rm = np.eye(6) * 1e-4
+    Rm[3:, 3:] = Rp
+    model = ekf.NavModel(_plant(jnp.float64), jnp.asarray([0, 0, 0, q, q, q]), jnp.zeros(3))
+    s0 = ekf.init(_pose([0, 0, 0], x0[:3]), np.r_[0, 0, 0, x0[3:]], np.zeros(3), P15)
+    T, sigma, P = map(np.asarray, _delayed_run(model, s0, forces, zs, jnp.asarray(Rm), valid))
+
+    I3, Z3 = np.eye(3), np.zeros((3, 3))
+    F = np.block([[I3, DT * I3], [Z3, I3]])
+    B = np.vstack([0.5 * DT**2 * I3, DT * I3]) / m
+    Q = np.block([[DT**3 / 3 * I3, DT**2 / 2 * I3], [DT**2 / 2 * I3, DT * I3]]) * q
+    H = np.hstack([I3, Z3])
+    x, Pk, saved, worst = x0.copy(), P0.copy(), {}, 0.0
+    for k in range(N_ORACLE):
+        x, Pk = F @ x + B @ forces[k], F @ Pk @ F.T + Q
+        if valid[k]:
+            saved[k] = (x.copy(), Pk.copy())
+        if k - LAG in saved:  # the sample of k - LAG arrives: back to its time, then forward
+            xs, Ps = saved.pop(k - LAG)
+            K = Ps @ H.T @ np.linalg.inv(H @ Ps @ H.T + Rp)
+            xs, Ps = xs + K @ (zs[k - LAG] - H @ xs), (np.eye(6) - K @ H) @ Ps
+            for j in range(k - LAG + 1, k + 1):
+                xs, Ps = F @ xs + B @ forces[j], F @ Ps @ F.T + Q
+            x, Pk = xs, Ps
+        est = np.r_[T[k, :3, 3], sigma[k, 3:]]
+        worst = max(worst, np.max(np.abs(est - x)) / np.max(np.abs(x)))
+        worst = max(worst, np.max(np.abs(P[k][np.ix_(TRANS, TRANS)] - Pk)) / np.max(np.abs(Pk)))
+    print(f"delayed oracle: max relative error {worst:.2e}")
+    assert worst < 1e-9
+
+
 # --------------------------------------------------------------------------------------
 # the transition matrix is the Jacobian of the mean map
 
