@@ -244,6 +244,54 @@ def test_gyro_jacobian_is_the_derivative_along_the_error_state():
     np.testing.assert_allclose(along(jnp.zeros(15)), pred, rtol=1e-15)
 
 
+N_BIAS = 3000
+B_TRUE = np.array([2e-4, -3e-4, 1e-4])  # rad/s (~40-60 deg/h)
+
+
+@jax.jit
+def _bias_run(model, s0, key):
+    """A tumbling free body, pose samples at 5 Hz, a gyro with a constant bias every period."""
+    R = jnp.diag(jnp.asarray([2e-3] * 3 + [0.02] * 3) ** 2)
+    g_var = 2e-5**2 / DT
+    T0 = _pose([0.2, -0.1, 0.3], [10.0, -3.0, 5.0])
+    sig = jnp.asarray([0.02, -0.03, 0.01, 0.05, 0.02, -0.01])
+
+    def step(c, k):
+        (T, s), st = c
+        T = T @ lie.exp(sig * DT)
+        k1, k2 = jax.random.split(jax.random.fold_in(key, k))
+        st = ekf.propagate(model, st, jnp.zeros(6), None, DT)
+        w = sig[:3] + B_TRUE + jnp.sqrt(g_var) * jax.random.normal(k1, (3,))
+        st, _ = ekf.update_gyro(st, w, jnp.zeros(3), g_var * jnp.eye(3), k >= 0)
+        n = jnp.asarray([2e-3] * 3 + [0.02] * 3) * jax.random.normal(k2, (6,))
+        st, _ = ekf.update_pose(st, T @ lie.exp(n), R, k % 20 == 0)
+        return ((T, s), st), (st.bias, jnp.sqrt(jnp.diagonal(st.P)[12:]))
+
+    return jax.lax.scan(step, ((T0, sig), s0), jnp.arange(N_BIAS))[1]
+
+
+def test_gyro_bias_is_estimated_from_pose_samples():
+    """The bias is observable through the gyro against the attitude of the pose samples
+    (N9's ``H``): after 30 s it is within 3 sigma of the truth and sigma has shrunk."""
+    model = ekf.NavModel(
+        _plant(jnp.float64),
+        jnp.asarray([1e-8] * 3 + [1e-6] * 3),
+        jnp.full(3, 1e-14),
+        dynamics="free",
+    )
+    P0 = np.diag([0.05**2] * 3 + [0.5**2] * 3 + [1e-4] * 3 + [1e-2] * 3 + [1e-3**2] * 3)
+    s0 = ekf.init(
+        _pose([0.2, -0.1, 0.3], [10.0, -3.0, 5.0]),
+        jnp.asarray([0.02, -0.03, 0.01, 0.05, 0.02, -0.01]),
+        jnp.zeros(3),
+        P0,
+    )
+    b, sd = map(np.asarray, _bias_run(model, s0, jax.random.key(3)))
+    print(f"bias estimate {b[-1]}, truth {B_TRUE}, 1-sigma {sd[-1]}")
+    assert np.all(np.abs(b[-1] - B_TRUE) < 3 * sd[-1])
+    assert np.all(sd[-1] < 0.05 * 1e-3)  # from 1e-3 rad/s: 20x smaller
+
+
 # --------------------------------------------------------------------------------------
 # (b) float32: symmetric positive definite over a long run
 
