@@ -5,7 +5,8 @@
 ``inf`` in; what a study does with a non-finite value (exclude it, count it as a failure,
 make an objective infinite) is the study's policy, stated where it reports. :func:`paired`
 summarises paired differences (common random numbers), :func:`wilson_interval` a binomial
-proportion. Plain NumPy; JSON-ready results (``None`` where undefined).
+proportion, :func:`anees_windows` the filter consistency of a batch (docs/equations.md N10).
+Plain NumPy; JSON-ready results (``None`` where undefined).
 """
 
 from __future__ import annotations
@@ -24,6 +25,9 @@ __all__ = [
     "describe_times",
     "paired",
     "wilson_interval",
+    "chi2_quantile",
+    "anees_bounds",
+    "anees_windows",
 ]
 
 #: Percentiles every summary reports.
@@ -152,3 +156,58 @@ def wilson_interval(k: int, n: int, level: float = LEVEL) -> tuple[float, float]
     c = (p + z * z / (2 * n)) / den
     h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
     return (max(0.0, c - h), min(1.0, c + h))
+
+
+def chi2_quantile(p: float, k: float) -> float:
+    """The ``p`` quantile of ``chi^2(k)`` by Wilson and Hilferty's cube-root normal
+    approximation, ``k (1 - a + z sqrt(a))^3``, ``a = 2 / (9 k)`` (relative error below 1e-4
+    for ``k >= 100``, under 3 % at ``k = 6``; ``tests/studies/test_stats.py``)."""
+    z = NormalDist().inv_cdf(p)
+    a = 2.0 / (9.0 * k)
+    return k * (1.0 - a + z * math.sqrt(a)) ** 3
+
+
+def anees_bounds(dof: int, n: int, level: float = LEVEL) -> tuple[float, float]:
+    """Two-sided ``level`` bounds of the average NEES (or NIS) of ``n`` rollouts of a
+    consistent filter: ``n ANEES ~ chi^2(n dof)`` (docs/equations.md N10)."""
+    k = n * dof
+    return (chi2_quantile((1 - level) / 2, k) / n, chi2_quantile((1 + level) / 2, k) / n)
+
+
+def anees_windows(
+    nees, t, window: float, *, dof: int, start: float = 0.0, level: float = LEVEL
+) -> list[dict[str, Any]]:
+    """The average NEES (or NIS) of a batch per time window.
+
+    ``nees`` ``[n, N]`` (rollouts x samples, NaN where a sample has none, e.g. NIS without an
+    update), ``t`` ``[N]`` (s); windows ``[start + i window, start + (i + 1) window)``. Per
+    window: ``anees`` the mean over rollouts and samples, ``lo``, ``hi`` the bounds of one
+    sample's batch mean (:func:`anees_bounds`; a window's mean of correlated samples is
+    tighter, so these are the lenient ones), ``inside``: the fraction of the window's samples
+    whose batch mean lies within them (about ``level`` for a consistent filter).
+    """
+    x = np.asarray(nees, dtype=float)
+    t = np.asarray(t, dtype=float)
+    n = x.shape[0]
+    lo, hi = anees_bounds(dof, n, level)
+    out = []
+    t0 = start
+    while t0 < t[-1] + 1e-9 * max(1.0, abs(t[-1])):
+        m = (t >= t0) & (t < t0 + window)
+        cols = x[:, m]
+        keep = np.all(np.isfinite(cols), axis=0)
+        per = cols[:, keep].mean(axis=0) if keep.any() else np.zeros(0)
+        inside = float(np.mean((per >= lo) & (per <= hi))) if per.size else None
+        out.append(
+            {
+                "t0": float(t0),
+                "t1": float(t0 + window),
+                "anees": float(per.mean()) if per.size else None,
+                "lo": float(lo),
+                "hi": float(hi),
+                "inside": inside,
+                "samples": int(per.size),
+            }
+        )
+        t0 += window
+    return out

@@ -50,3 +50,25 @@ def test_describe_matches_numpy_over_the_finite_values():
     assert one["std"] == 0.0 and one["stderr"] == 0.0
     empty = describe([])
     assert empty["n"] == 0 and empty["mean"] is None and empty["p50"] is None
+
+
+def test_chi2_quantile_and_anees_windows():
+    from scipy.stats import chi2
+
+    from rvdjax.studies.stats import anees_bounds, anees_windows, chi2_quantile
+
+    for k, tol in ((6, 3e-2), (100, 1e-4), (1536, 1e-5)):
+        for p in (0.025, 0.975):
+            assert abs(chi2_quantile(p, k) / chi2.ppf(p, k) - 1) < tol, (k, p)
+    lo, hi = anees_bounds(6, 256)
+    assert lo < 6 < hi
+    rng = np.random.default_rng(0)
+    t = np.arange(300) * 0.5
+    good = rng.chisquare(6, size=(256, t.size))
+    w = anees_windows(good, t, 60.0, dof=6, start=30.0)
+    assert [r["t0"] for r in w] == [30.0, 90.0]  # the last, partial window: 90 .. 150 s
+    assert all(0.85 < r["inside"] <= 1.0 and abs(r["anees"] - 6) < 0.1 for r in w)
+    bad = anees_windows(good * 1.5, t, 60.0, dof=6, start=30.0)  # an overconfident filter
+    assert all(r["inside"] < 0.05 for r in bad)
+    nis = np.where(np.arange(t.size) % 4 == 0, good, np.nan)  # samples without an update
+    assert anees_windows(nis, t, 60.0, dof=6)[0]["samples"] == 30
