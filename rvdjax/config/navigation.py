@@ -112,7 +112,8 @@ class NavigationConfig(Section):
         "filter: spectral density of the white twist-acceleration noise, rotation first",
     )
     q_bias: float = field(
-        1e-14, "float", "(rad/s)^2/s", "filter: spectral density of the gyro bias walk",
+        2e-13, "float", "(rad/s)^2/s",
+        "filter: spectral density of the gyro bias walk (rrw^2 + 2 bias_instability^2 / tau)",
         range=NONNEGATIVE,
     )  # fmt: skip
     initial_std: tuple[float, ...] = field(

@@ -162,7 +162,7 @@ EXPECTED_DEFAULTS = {
         target_attitude_sigma=0.01,
         target_rate_sigma=1e-4,
         q_twist=(1e-6,) * 3 + (1e-4,) * 3,
-        q_bias=1e-14,
+        q_bias=2e-13,
         initial_std=(0.05,) * 3 + (0.5,) * 3 + (0.005,) * 3 + (0.05,) * 3 + (1e-5,) * 3,
     ),
     "mismatch": dict(mass_factor=1.0, inertia_factor=1.0),
