@@ -199,6 +199,7 @@ def test_delayed_pose_sample_equals_a_kalman_filter_that_goes_back_in_time():
 # the transition matrix is the Jacobian of the mean map
 
 
+@jax.jit
 def _mean_step(model, T, sigma, wrench, tgt):
     z = jnp.zeros((15, 15), sigma.dtype)
     s = ekf.propagate(model, ekf.init(T, sigma, z[0, :3], z), wrench, tgt, DT)
@@ -222,7 +223,7 @@ def test_transition_matrix_is_the_jacobian_of_the_mean_map():
         Tb, sb = _mean_step(model, T @ lie.exp(d[:6]), sigma + d[6:], wrench, tgt)
         return jnp.concatenate([lie.log(lie.inverse(T1) @ Tb), sb - s1])
 
-    Jm = np.asarray(jax.jacfwd(mapped)(jnp.zeros(12)))
+    Jm = np.asarray(jax.jit(jax.jacfwd(mapped))(jnp.zeros(12)))
     # the mean map is Euler in sigma, Phi of second order: they agree to O(dt^2 |A|^2);
     # a wrong sign of ad or a transposed block of F is off by O(dt |A|) ~ 1e-3
     err = np.abs(Phi[:12, :12] - Jm).max()
