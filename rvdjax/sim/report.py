@@ -109,7 +109,11 @@ def report(
         "reach_band_source": band_how,
         "noise_floor": floor,
         "noise_floor_source": (
-            "the same rollout (plant, noise, disturbance, model error, key) started at the "
+            "the same rollout (plant, sensors, disturbance, model error, key) started at the "
+            "docked state on the surface (h = D, sigma = 0); its errors are what the navigation "
+            "filter's estimation errors ([navigation], filter = ekf) leave through the controller"
+            if scn.navigation.filter != "ideal"
+            else "the same rollout (plant, noise, disturbance, model error, key) started at the "
             "docked state on the surface (h = D, sigma = 0); its errors are what measurement "
             f"noise of standard deviation {pose[:3].tolist()} rad and {pose[3:].tolist()} m "
             "(noise.pose_cov, tangent space) leaves through the controller"
@@ -210,7 +214,12 @@ def summary_lines(scn: Scenario, m: dict, r: dict) -> list[str]:
         lines.append(
             f"  noise floor: a chaser started docked keeps errors of {fl['position_rms']:.3g} m "
             f"and {fl['attitude_rms']:.3g} rad RMS (95 %: {fl['position_p95']:.3g} m, "
-            f"{fl['attitude_p95']:.3g} rad), from the measurement noise (noise.pose_cov)"
+            f"{fl['attitude_p95']:.3g} rad), from "
+            + (
+                "the navigation filter's errors ([navigation])"
+                if scn.navigation.filter != "ideal"
+                else "the measurement noise (noise.pose_cov)"
+            )
         )
     for text in r["criteria_below_noise_floor"]:
         lines.append(f"  note: {text}: the noise makes it unreachable")
