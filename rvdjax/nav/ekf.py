@@ -18,7 +18,6 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jax.scipy.linalg import cho_solve
 from jaxtyping import Array, Bool, Float, Int
 
 from rvdjax.core import lie
@@ -122,6 +121,32 @@ def _symmetric(P):
     return 0.5 * (P + P.T)
 
 
+def _cholesky(S: Float[Array, "m m"]) -> list[list]:
+    """Lower Cholesky factor of a small SPD matrix, unrolled (entries as arrays): elementwise
+    code, which ``vmap`` and ``rvdjax.soa`` batch without LAPACK calls."""
+    m = S.shape[-1]
+    L = [[None] * m for _ in range(m)]
+    for j in range(m):
+        d = S[j, j] - sum(L[j][k] * L[j][k] for k in range(j))
+        L[j][j] = jnp.sqrt(d)
+        inv = 1.0 / L[j][j]
+        for i in range(j + 1, m):
+            L[i][j] = (S[i, j] - sum(L[i][k] * L[j][k] for k in range(j))) * inv
+    return L
+
+
+def _cho_solve(L: list[list], B: Float[Array, "m ..."]) -> Float[Array, "m ..."]:
+    """``S^-1 B`` from :func:`_cholesky`'s ``L`` (forward, then back substitution)."""
+    m = len(L)
+    y = []
+    for i in range(m):
+        y.append((B[i] - sum(L[i][k] * y[k] for k in range(i))) / L[i][i])
+    x = [None] * m
+    for i in reversed(range(m)):
+        x[i] = (y[i] - sum(L[k][i] * x[k] for k in range(i + 1, m))) / L[i][i]
+    return jnp.stack(x)
+
+
 def transition(
     model: NavModel,
     state: NavState,
@@ -203,14 +228,14 @@ def update(
     P = state.P
     r, H, R = (jnp.asarray(x, P.dtype) for x in (r, H, R))  # the state's dtype throughout
     S = _symmetric(H @ P @ H.T + R)
-    L = jnp.linalg.cholesky(S)
+    L = _cholesky(S)
     PHt = P @ H.T
-    K = cho_solve((L, True), PHt.T).T
+    K = _cho_solve(L, PHt.T).T
     dx = K @ r
     IKH = jnp.eye(N, dtype=P.dtype) - K @ H
     P_new = _symmetric(IKH @ P @ IKH.T + K @ R @ K.T)
     new = NavState(_retract(state.T, dx[:6]), state.sigma + dx[6:12], state.bias + dx[12:], P_new)
-    nis = r @ cho_solve((L, True), r)
+    nis = r @ _cho_solve(L, r)
     out = jax.tree.map(lambda a, b: jnp.where(valid, a, b), new, state)
     return out, jnp.where(valid, nis, jnp.zeros_like(nis))
 
@@ -293,9 +318,9 @@ def delay_pose(
     H = jnp.concatenate([jnp.eye(6, dtype=dtype), jnp.zeros((6, 9), dtype)], axis=1)
     R = jnp.asarray(R, dtype)
     S = _symmetric(H @ state.P @ H.T + R)
-    L = jnp.linalg.cholesky(S)
-    K = cho_solve((L, True), H @ state.P).T
-    nis = r @ cho_solve((L, True), r)
+    L = _cholesky(S)
+    K = _cho_solve(L, H @ state.P).T
+    nis = r @ _cho_solve(L, r)
     return Delayed(
         K @ r,
         K @ S @ K.T,
@@ -337,5 +362,4 @@ def error_state(
 
 def nees(e: Float[Array, " n"], P: Float[Array, "n n"]) -> Float[Array, ""]:
     """Normalised estimation error squared ``e^T P^-1 e`` (N10); ``e``, ``P`` any block."""
-    L = jnp.linalg.cholesky(_symmetric(P))
-    return e @ cho_solve((L, True), e)
+    return e @ _cho_solve(_cholesky(_symmetric(P)), e)

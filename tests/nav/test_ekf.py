@@ -445,7 +445,7 @@ def test_gradient_in_a_process_noise_scale_matches_central_differences():
     )
     valid = jnp.asarray(np.arange(N_GRAD) % 4 == 0)
     f = lambda c: _grad_loss(c, model, s0, zs, valid, truth)
-    c0, h = 1.7, 1e-5
+    c0, h = 1.7, 1e-3
     g = float(jax.grad(f)(jnp.asarray(c0)))
     fd = (float(f(jnp.asarray(c0 + h))) - float(f(jnp.asarray(c0 - h)))) / (2 * h)
     rel = abs(g - fd) / abs(fd)
