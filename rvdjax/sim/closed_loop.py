@@ -10,7 +10,7 @@ control period (``mode = "sampled"``, what flight software does) or the law is e
 every solver stage (``"continuous"``, what the paper's stability proof assumes). Sample ``k``
 draws its noise from ``fold_in(key, k)``, so a rollout is reproducible from its key alone.
 With ``navigation.filter = "ekf"`` (``Simulation.nav``, ``rvdjax.nav.navigator``) the
-controller gets the error-state EKF's estimate from the sensors instead (equations.md N1-N10);
+controller gets the error-state EKF's estimate from the sensors instead (equations.md N1-N11);
 the filter state rides in the scan's carry beside the controller's.
 """
 

@@ -128,10 +128,78 @@ def test_oracle_linear_gaussian_equals_a_numpy_kalman_filter():
     assert worst < 1e-9
 
 
+LAG, EVERY_LAG = 3, 5
+
+
+@jax.jit
+def _delayed_run(model, s0, forces, zs, Rm, valid):
+    tgt = _target(jnp.float64)
+    zero3 = jnp.zeros(3)
+
+    def step(carry, inp):
+        s, d = carry
+        f, z, v = inp
+        Phi, Qd, a = ekf.transition(model, s, jnp.concatenate([zero3, f]), tgt, DT)
+        s = ekf.predict(s, Phi, Qd, a, DT)
+        s, d, _ = ekf.delay_apply(s, ekf.delay_advance(d, Phi))
+        zT = lie.from_rotation_translation(jnp.eye(3), z)
+        d_new = ekf.delay_pose(s, zT, Rm, v, LAG)
+        d = jax.tree.map(lambda a, b: jnp.where(v, a, b), d_new, d)
+        return (s, d), (s.T, s.sigma, s.P)
+
+    return jax.lax.scan(step, (s0, ekf.no_delayed(jnp.float64)), (forces, zs, valid))[1]
+
+
+def test_delayed_pose_sample_equals_a_kalman_filter_that_goes_back_in_time():
+    """Larsen's extrapolation (N11) is exact for a linear system without other samples in
+    the lag: against a NumPy KF that, when a sample arrives LAG periods late, goes back to
+    its time, updates, and propagates forward again."""
+    rng = np.random.default_rng(1)
+    q, m = 2e-3, 100.0
+    A = rng.normal(size=(6, 6))
+    P0 = A @ A.T / 6 + 0.1 * np.eye(6)
+    Rp = 1e-3 * np.eye(3) + np.diag([1e-3, 2e-3, 3e-3])
+    x0 = np.r_[1.0, -2.0, 3.0, 0.1, 0.2, -0.3]
+    forces = rng.normal(size=(N_ORACLE, 3))
+    zs = x0[:3] + rng.normal(size=(N_ORACLE, 3))
+    valid = np.arange(N_ORACLE) % EVERY_LAG == 1
+    P15 = np.zeros((15, 15))
+    P15[np.ix_(TRANS, TRANS)] = P0
+    Rm = np.eye(6) * 1e-4
+    Rm[3:, 3:] = Rp
+    model = ekf.NavModel(_plant(jnp.float64), jnp.asarray([0, 0, 0, q, q, q]), jnp.zeros(3))
+    s0 = ekf.init(_pose([0, 0, 0], x0[:3]), np.r_[0, 0, 0, x0[3:]], np.zeros(3), P15)
+    T, sigma, P = map(np.asarray, _delayed_run(model, s0, forces, zs, jnp.asarray(Rm), valid))
+
+    I3, Z3 = np.eye(3), np.zeros((3, 3))
+    F = np.block([[I3, DT * I3], [Z3, I3]])
+    B = np.vstack([0.5 * DT**2 * I3, DT * I3]) / m
+    Q = np.block([[DT**3 / 3 * I3, DT**2 / 2 * I3], [DT**2 / 2 * I3, DT * I3]]) * q
+    H = np.hstack([I3, Z3])
+    x, Pk, saved, worst = x0.copy(), P0.copy(), {}, 0.0
+    for k in range(N_ORACLE):
+        x, Pk = F @ x + B @ forces[k], F @ Pk @ F.T + Q
+        if valid[k]:
+            saved[k] = (x.copy(), Pk.copy())
+        if k - LAG in saved:  # the sample of k - LAG arrives: back to its time, then forward
+            xs, Ps = saved.pop(k - LAG)
+            K = Ps @ H.T @ np.linalg.inv(H @ Ps @ H.T + Rp)
+            xs, Ps = xs + K @ (zs[k - LAG] - H @ xs), (np.eye(6) - K @ H) @ Ps
+            for j in range(k - LAG + 1, k + 1):
+                xs, Ps = F @ xs + B @ forces[j], F @ Ps @ F.T + Q
+            x, Pk = xs, Ps
+        est = np.r_[T[k, :3, 3], sigma[k, 3:]]
+        worst = max(worst, np.max(np.abs(est - x)) / np.max(np.abs(x)))
+        worst = max(worst, np.max(np.abs(P[k][np.ix_(TRANS, TRANS)] - Pk)) / np.max(np.abs(Pk)))
+    print(f"delayed oracle: max relative error {worst:.2e}")
+    assert worst < 1e-9
+
+
 # --------------------------------------------------------------------------------------
 # the transition matrix is the Jacobian of the mean map
 
 
+@jax.jit
 def _mean_step(model, T, sigma, wrench, tgt):
     z = jnp.zeros((15, 15), sigma.dtype)
     s = ekf.propagate(model, ekf.init(T, sigma, z[0, :3], z), wrench, tgt, DT)
@@ -155,7 +223,7 @@ def test_transition_matrix_is_the_jacobian_of_the_mean_map():
         Tb, sb = _mean_step(model, T @ lie.exp(d[:6]), sigma + d[6:], wrench, tgt)
         return jnp.concatenate([lie.log(lie.inverse(T1) @ Tb), sb - s1])
 
-    Jm = np.asarray(jax.jacfwd(mapped)(jnp.zeros(12)))
+    Jm = np.asarray(jax.jit(jax.jacfwd(mapped))(jnp.zeros(12)))
     # the mean map is Euler in sigma, Phi of second order: they agree to O(dt^2 |A|^2);
     # a wrong sign of ad or a transposed block of F is off by O(dt |A|) ~ 1e-3
     err = np.abs(Phi[:12, :12] - Jm).max()
@@ -175,6 +243,54 @@ def test_gyro_jacobian_is_the_derivative_along_the_error_state():
 
     np.testing.assert_allclose(H, jax.jacfwd(along)(jnp.zeros(15)), rtol=0, atol=1e-15)
     np.testing.assert_allclose(along(jnp.zeros(15)), pred, rtol=1e-15)
+
+
+N_BIAS = 3000
+B_TRUE = np.array([2e-4, -3e-4, 1e-4])  # rad/s (~40-60 deg/h)
+
+
+@jax.jit
+def _bias_run(model, s0, key):
+    """A tumbling free body, pose samples at 5 Hz, a gyro with a constant bias every period."""
+    R = jnp.diag(jnp.asarray([2e-3] * 3 + [0.02] * 3) ** 2)
+    g_var = 2e-5**2 / DT
+    T0 = _pose([0.2, -0.1, 0.3], [10.0, -3.0, 5.0])
+    sig = jnp.asarray([0.02, -0.03, 0.01, 0.05, 0.02, -0.01])
+
+    def step(c, k):
+        (T, s), st = c
+        T = T @ lie.exp(sig * DT)
+        k1, k2 = jax.random.split(jax.random.fold_in(key, k))
+        st = ekf.propagate(model, st, jnp.zeros(6), None, DT)
+        w = sig[:3] + B_TRUE + jnp.sqrt(g_var) * jax.random.normal(k1, (3,))
+        st, _ = ekf.update_gyro(st, w, jnp.zeros(3), g_var * jnp.eye(3), k >= 0)
+        n = jnp.asarray([2e-3] * 3 + [0.02] * 3) * jax.random.normal(k2, (6,))
+        st, _ = ekf.update_pose(st, T @ lie.exp(n), R, k % 20 == 0)
+        return ((T, s), st), (st.bias, jnp.sqrt(jnp.diagonal(st.P)[12:]))
+
+    return jax.lax.scan(step, ((T0, sig), s0), jnp.arange(N_BIAS))[1]
+
+
+def test_gyro_bias_is_estimated_from_pose_samples():
+    """The bias is observable through the gyro against the attitude of the pose samples
+    (N9's ``H``): after 30 s it is within 3 sigma of the truth and sigma has shrunk."""
+    model = ekf.NavModel(
+        _plant(jnp.float64),
+        jnp.asarray([1e-8] * 3 + [1e-6] * 3),
+        jnp.full(3, 1e-14),
+        dynamics="free",
+    )
+    P0 = np.diag([0.05**2] * 3 + [0.5**2] * 3 + [1e-4] * 3 + [1e-2] * 3 + [1e-3**2] * 3)
+    s0 = ekf.init(
+        _pose([0.2, -0.1, 0.3], [10.0, -3.0, 5.0]),
+        jnp.asarray([0.02, -0.03, 0.01, 0.05, 0.02, -0.01]),
+        jnp.zeros(3),
+        P0,
+    )
+    b, sd = map(np.asarray, _bias_run(model, s0, jax.random.key(3)))
+    print(f"bias estimate {b[-1]}, truth {B_TRUE}, 1-sigma {sd[-1]}")
+    assert np.all(np.abs(b[-1] - B_TRUE) < 3 * sd[-1])
+    assert np.all(sd[-1] < 0.05 * 1e-3)  # from 1e-3 rad/s: 20x smaller
 
 
 # --------------------------------------------------------------------------------------
@@ -329,7 +445,7 @@ def test_gradient_in_a_process_noise_scale_matches_central_differences():
     )
     valid = jnp.asarray(np.arange(N_GRAD) % 4 == 0)
     f = lambda c: _grad_loss(c, model, s0, zs, valid, truth)
-    c0, h = 1.7, 1e-5
+    c0, h = 1.7, 1e-3
     g = float(jax.grad(f)(jnp.asarray(c0)))
     fd = (float(f(jnp.asarray(c0 + h))) - float(f(jnp.asarray(c0 - h)))) / (2 * h)
     rel = abs(g - fd) / abs(fd)
