@@ -18,7 +18,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from rvdjax.core import lie
 from rvdjax.core.dynamics import (
@@ -152,7 +152,7 @@ def transition(
     state: NavState,
     wrench: Float[Array, "6"],
     target: TargetState | None,
-    dt: Float[Array, ""],
+    dt: Float[ArrayLike, ""],
 ) -> tuple[Float[Array, "15 15"], Float[Array, "15 15"], Float[Array, "6"]]:
     """``(Phi, Q_d, a)`` of one period (N6): ``A`` of the error dynamics (``-ad_sigma`` and
     ``I`` for the pose, ``d sigma_dot / d dx`` by forward-mode AD of ``twist_rate`` along
@@ -189,7 +189,7 @@ def predict(
     Phi: Float[Array, "15 15"],
     Qd: Float[Array, "15 15"],
     a: Float[Array, "6"],
-    dt: Float[Array, ""],
+    dt: Float[ArrayLike, ""],
 ) -> NavState:
     """The propagation of N6 with ``(Phi, Q_d, a)`` of :func:`transition`: ``h exp(sigma dt
     + a dt^2 / 2)``, ``sigma + a dt``, ``P <- Phi P Phi^T + Q_d`` (symmetrised)."""
@@ -204,7 +204,7 @@ def propagate(
     state: NavState,
     wrench: Float[Array, "6"],
     target: TargetState | None,
-    dt: Float[Array, ""],
+    dt: Float[ArrayLike, ""],
 ) -> NavState:
     """One control period ``dt`` (s) with the commanded wrench held (N5-N6):
     :func:`transition`, then :func:`predict`."""

@@ -15,7 +15,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float, Int, Key
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, Key
 
 from rvdjax.core import lie
 from rvdjax.core.dynamics import PlantState, RelativeState, TargetState
@@ -81,9 +81,9 @@ def step(
     omega_c: Float[Array, "3"],
     k: Int[Array, ""],
     t: Float[Array, ""],
-    dt: Float[Array, ""],
+    dt: Float[ArrayLike, ""],
     key: Key[Array, ""],
-) -> tuple[NavCarry, RelativeState, TargetState, Float[Array, ""], Bool[Array, ""]]:
+) -> tuple[NavCarry, RelativeState, TargetState, NavRecord]:
     """Period ``k`` at time ``t`` (s) for the true state ``x`` and chaser rate ``omega_c``
     (rad/s). Returns ``(carry, estimate, target telemetry, record)``; the caller sets
     ``carry.wrench`` to the wrench it commands next."""

@@ -18,7 +18,7 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float, Int, Key
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, Key
 
 from rvdjax.core import lie
 from rvdjax.core.dynamics import TargetState
@@ -124,12 +124,12 @@ def marker_pose(sensor: PoseSensor, h: Float[Array, "4 4"]) -> Float[Array, "4 4
     return lie.inverse(h @ sensor.mount) @ sensor.marker
 
 
-def pose_sigma(sensor: PoseSensor, rng: Float[Array, ""]) -> Float[Array, "6"]:
+def pose_sigma(sensor: PoseSensor, rng: Float[ArrayLike, ""]) -> Float[Array, "6"]:
     """1-sigma noise per axis at range ``rng`` (m): ``sigma0 + sigma_per_m * rng``. ``[6]``."""
     return sensor.sigma0 + sensor.sigma_per_m * rng
 
 
-def pose_covariance(sensor: PoseSensor, rng: Float[Array, ""]) -> Float[Array, "6 6"]:
+def pose_covariance(sensor: PoseSensor, rng: Float[ArrayLike, ""]) -> Float[Array, "6 6"]:
     """Noise covariance (sensor frame, rotation first) at range ``rng``. ``[6, 6]``."""
     return jnp.diag(pose_sigma(sensor, rng) ** 2)
 
@@ -209,7 +209,7 @@ def gyro_bias(gyro: Gyro, state: GyroState) -> Float[Array, "3"]:
     return gyro.turn_on_bias + state.walk + state.markov
 
 
-def gyro_variance(gyro: Gyro, dt: Float[Array, ""]) -> Float[Array, ""]:
+def gyro_variance(gyro: Gyro, dt: Float[ArrayLike, ""]) -> Float[Array, ""]:
     """Variance of one sample's white noise, ``arw^2 / (period dt)`` ((rad/s)^2) (N2)."""
     return gyro.arw**2 / (gyro.period * dt)
 
@@ -219,7 +219,7 @@ def measure_gyro(
     state: GyroState,
     omega: Float[Array, "3"],
     k: Int[Array, ""],
-    dt: Float[Array, ""],
+    dt: Float[ArrayLike, ""],
     key: Key[Array, ""],
 ) -> tuple[Float[Array, "3"], Bool[Array, ""], GyroState]:
     """``(rate (rad/s), valid, new state)`` for the true body rate ``omega`` at period ``k``.
