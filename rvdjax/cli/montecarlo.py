@@ -84,7 +84,8 @@ def register(sub) -> argparse.ArgumentParser:
         help="run the chunks in order and stop once the successes show a success probability "
         ">= P at confidence C (the one-sided Clopper-Pearson lower bound reaches P), or show "
         "that it is not met (the upper bound falls below P), else at --n; e.g. --until "
-        "0.9973:0.9 (summary.json: until; exit status 0 either way; one process only; default: none, run all --n)",
+        "0.9973:0.9 (summary.json: until; exit status 0 either way; one process only; "
+        "default: none, run all --n)",
     )
     add_engine_arg(p, "chunks (per jitted call, after padding to the device count)")
     p.add_argument("--quiet", action="store_true", help="no progress bar or messages")

@@ -937,3 +937,36 @@ def test_until_stops_once_decided_and_resumes_at_the_same_chunk(tmp_path):
     for bad in ((0.7,), (1.0, 0.9), (0.7, 0.0), "0.7:0.9"):
         with pytest.raises(montecarlo.MonteCarloError, match="until"):
             unchecked(loose, N, until=bad, **kw)
+
+
+def test_a_sweep_with_the_filter_reports_its_estimation_and_consistency(monkeypatch):
+    """With navigation.filter = "ekf": per-rollout estimation metrics (``nav_*``, those of
+    ``nav.navigator.estimation_metrics``) summarised in ``navigation``, and the NEES / NIS
+    histories averaged per window in ``anees``, against NumPy over the returned arrays."""
+    from rvdjax.studies.montecarlo import run as mc_run
+
+    monkeypatch.setattr(mc_run, "ANEES_WINDOW_S", 0.5)  # a 2 s sweep: windows of 0.5 s from 0
+    monkeypatch.setattr(mc_run, "ANEES_START_S", 0.0)
+    scn = SCN.with_overrides(['navigation.filter="ekf"', "navigation.camera_fov_deg=360.0",
+                              "navigation.camera_range=[0.0, 200.0]"])  # fmt: skip
+    r = montecarlo.run_montecarlo(scn, CS, seed=SEED, chunk_size=CS, quiet=True, progress=False)
+    ok = ~r.metrics["failed"]
+    nav = r.summary["navigation"]
+    assert {"position_error_rms", "velocity_error_rms", "nees_pose_mean", "nis_mean"} <= set(nav)
+    x = r.metrics["nav_velocity_error_rms"][ok]
+    assert (
+        nav["velocity_error_rms"]["n"] == ok.sum() and nav["velocity_error_rms"]["max"] == x.max()
+    )
+    t = r.trajectory["t"]
+    # NIS only where a pose update was: the camera's 5 Hz against 50 Hz records (sim.dt 0.01,
+    # save_every 2), 1 in 10
+    assert np.mean(np.isfinite(r.trajectory["traj_nis"])) == pytest.approx(0.1, abs=0.02)
+    for name, key in (("pose", "traj_nees_pose"), ("nis", "traj_nis")):
+        w = r.summary["anees"][name]
+        assert len(w) == 4 and w[0]["t0"] == 0.0 and w[-1]["t1"] == 2.0
+        a = r.trajectory[key][ok]
+        m = (t >= 0.5) & (t < 1.0)
+        cols = a[:, m][:, np.all(np.isfinite(a[:, m]), axis=0)]
+        assert w[1]["anees"] == pytest.approx(cols.mean(), rel=1e-12)
+    ideal = montecarlo.run_montecarlo(SCN, CS, seed=SEED, chunk_size=CS, quiet=True, progress=False)
+    assert "navigation" not in ideal.summary and "anees" not in ideal.summary

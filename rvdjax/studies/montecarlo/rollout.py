@@ -21,9 +21,11 @@ from collections.abc import Sequence
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.sharding import PartitionSpec as P
 
+from rvdjax.nav.navigator import estimation_metrics
 from rvdjax.sim import closed_loop, devices
 from rvdjax.sim.dispersion import dispersed_rollout
 from rvdjax.sim.setup import Setup, rollout_metrics
@@ -36,6 +38,7 @@ __all__ = [
     "FINAL_STATE",
     "FINITE_KEYS",
     "STORED_TRAJECTORY_KEYS",
+    "NAV_TRAJECTORY_KEYS",
     "sweep_metrics",
     "rollout_outputs",
     "rollout",
@@ -92,6 +95,9 @@ TIME_METRICS = (
 )
 #: The decimated trajectory arrays a sweep stores per rollout (``dispersion.trajectory``).
 STORED_TRAJECTORY_KEYS = ("traj_rel_position", "traj_attitude_error", "traj_s", "traj_s_true")
+#: With the navigation filter: its per-sample consistency (NEES of pose and twist, NIS of the
+#: pose update, NaN where none), stored beside the trajectory and summarised per window.
+NAV_TRAJECTORY_KEYS = ("traj_nees_pose", "traj_nees_twist", "traj_nis")
 
 
 def sweep_metrics(tr: closed_loop.Trajectory, crit, band) -> dict:
@@ -103,9 +109,13 @@ def sweep_metrics(tr: closed_loop.Trajectory, crit, band) -> dict:
 
 def rollout_outputs(tr: closed_loop.Trajectory, dr: dict, s: Setup) -> dict:
     """What a sweep stores of one rollout: :func:`sweep_metrics` (with ``s``'s criteria and
-    band), the draws ``dr`` as ``draw_*`` and the decimated trajectory ``traj_*`` (if
-    ``s.dispersion.trajectory``)."""
+    band), the draws ``dr`` as ``draw_*``, with the navigation filter its estimation metrics
+    as ``nav_*`` (``rvdjax.nav.navigator.estimation_metrics``), and the decimated trajectory
+    ``traj_*`` (if ``s.dispersion.trajectory``; with the filter also
+    :data:`NAV_TRAJECTORY_KEYS`)."""
     out = sweep_metrics(tr, s.criteria, s.band)
+    if tr.nav is not None:
+        out.update({f"nav_{k}": v for k, v in estimation_metrics(tr.nav).items()})
     out.update(
         draw_pose_xi=dr["pose_xi"],
         draw_twist=dr["twist"],
@@ -121,6 +131,11 @@ def rollout_outputs(tr: closed_loop.Trajectory, dr: dict, s: Setup) -> dict:
         out["traj_attitude_error"] = tr.attitude_error[::every]
         out["traj_s"] = tr.s[::every]
         out["traj_s_true"] = tr.s_true[::every]
+        if tr.nav is not None:
+            nis = jnp.where(tr.nav.pose_valid, tr.nav.nis, jnp.nan)
+            out["traj_nees_pose"] = tr.nav.nees_pose[::every]
+            out["traj_nees_twist"] = tr.nav.nees_twist[::every]
+            out["traj_nis"] = nis[::every]
     return out
 
 

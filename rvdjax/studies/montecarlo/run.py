@@ -45,6 +45,7 @@ from rvdjax.sim.resources import RECORD_VALUES, check_fits, trajectory_bytes
 from rvdjax.sim.setup import Setup, as_setup, floor_to_host, record_times, with_band
 from rvdjax.studies.montecarlo import store
 from rvdjax.studies.montecarlo.rollout import (
+    NAV_TRAJECTORY_KEYS,
     STORED_TRAJECTORY_KEYS,
     run_chunk,
     runner,
@@ -59,7 +60,7 @@ from rvdjax.studies.montecarlo.summary import (
     summarize,
 )
 from rvdjax.studies.progress import log, progress_bar
-from rvdjax.studies.stats import success_confidence
+from rvdjax.studies.stats import anees_windows, success_confidence
 
 __all__ = [
     "MonteCarloResult",
@@ -145,6 +146,9 @@ def _until_verdict(successes: dict[int, int], bounds, c: int, until) -> str | No
 MAX_CHUNKS = 100_000
 #: Numbers a rollout keeps besides its trajectory (metrics, final state, draws): a bound.
 _ROLLOUT_VALUES = 128
+#: The windows of the filter's consistency in summary.json (``anees``): 60 s each, from 30 s
+#: (after the filter's initial transient).
+ANEES_WINDOW_S, ANEES_START_S = 60.0, 30.0
 #: Approach paths drawn in approach_3d.png.
 APPROACH_PATHS = 200
 
@@ -433,11 +437,14 @@ def _finalize(info, chunks, outdir, timing) -> MonteCarloResult:
     pos_hist: list[np.ndarray] = []
     att_hist: list[np.ndarray] = []
     paths: list[np.ndarray] = []
+    nav_hist: dict[str, list[np.ndarray]] = {}
     for res in chunks:
         for k, v in res.items():
-            if k in STORED_TRAJECTORY_KEYS:
+            if k in STORED_TRAJECTORY_KEYS or k in NAV_TRAJECTORY_KEYS:
                 if outdir is None:
                     traj.setdefault(k, []).append(v)
+                if k in NAV_TRAJECTORY_KEYS:
+                    nav_hist.setdefault(k, []).append(v)
             else:
                 parts.setdefault(k, []).append(v)
         if d.trajectory:
@@ -463,6 +470,14 @@ def _finalize(info, chunks, outdir, timing) -> MonteCarloResult:
     }
     if until_info is not None:
         extra["until"] = until_info
+    if nav_hist:  # the filter's consistency per window, over the rollouts that did not fail
+        t, ok = trajectory_times(s), ~classes["failed"]
+        extra["anees"] = {
+            name: anees_windows(np.concatenate(nav_hist[key])[ok], t, ANEES_WINDOW_S,
+                                dof=6, start=ANEES_START_S)
+            for name, key in (("pose", "traj_nees_pose"), ("twist", "traj_nees_twist"),
+                              ("nis", "traj_nis"))
+        }  # fmt: skip
     summary = summarize(metrics, scn.criteria, extra=extra)
     env = None
     if d.trajectory:

@@ -117,6 +117,11 @@ def summarize(
             continue
         x = np.asarray(metrics[k], dtype=np.float64)[ok]
         stats[k] = describe_times(x) if k in TIME_METRICS else describe(x)
+    nav = {  # the navigation filter's estimation metrics (rollout.rollout_outputs)
+        k[4:]: describe(np.asarray(v, dtype=np.float64)[ok])
+        for k, v in metrics.items()
+        if k.startswith("nav_")
+    }
     n_docked = int(np.sum(cls["docked"]))
     n_success = int(np.sum(cls["success"]))
     out = {
@@ -145,6 +150,8 @@ def summarize(
         "diverged_indices": _indices(cls["diverged"], index),
         "stats": stats,
     }
+    if nav:
+        out["navigation"] = nav
     if extra:
         out.update(extra)
     return out
