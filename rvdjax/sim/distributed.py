@@ -267,9 +267,8 @@ def lost(why: str) -> None:
 def is_peer_failure(exc: BaseException) -> bool:
     """Whether ``exc`` (raised by a collective of a multi-process job) says a peer is gone."""
     text = str(exc)
-    return jax.process_count() > 1 and any(
-        k in text for k in ("Gloo", "Connection closed by peer", "Connection reset by peer")
-    )
+    marks = ("Gloo", "Connection closed by peer", "Connection reset by peer")
+    return any(k in text for k in marks) and jax.process_count() > 1  # the text first: cheap
 
 
 def _start_watch(client, where: str, silence: int, prog: str) -> None:

@@ -476,3 +476,23 @@ def test_corridor_term_is_the_lateral_excess_inside_the_keep_out_sphere():
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-300)
     assert got[0] == 0.0 and got[1] > 0.6 and got[2] > 0.2 and got[3] < 1e-30
     assert got[4] < 0.02 * 0.01  # docked: under a hundredth of its lateral offset
+
+
+def test_a_folder_another_run_holds_is_refused_before_anything_is_written(tmp_path):
+    """tune takes the run folder's lock (rvdjax.io.lock) before writing: a folder another
+    open file description holds (as another process would) is refused naming the holder,
+    and nothing but the lock file is there."""
+    import fcntl
+    import os
+
+    from rvdjax.io import lock
+
+    out = tmp_path / "busy"
+    out.mkdir()
+    record = {"pid": 4242, "host": "elsewhere", "command": "another tune", "since": 0}
+    (out / lock.LOCK_NAME).write_text(json.dumps(record))
+    with open(out / lock.LOCK_NAME) as f:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(lock.LockError, match=r"busy is in use by pid 4242 on elsewhere"):
+            tune.run(SCN, out=out, steps=1, quiet=True, plot=False)
+    assert os.listdir(out) == [lock.LOCK_NAME]
