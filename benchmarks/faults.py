@@ -284,8 +284,7 @@ def multiprocess(tmp: Path) -> dict:
         t0 = time.monotonic()
         record(f"process {victim} killed mid-sweep: process {1 - victim}", procs[1 - victim], t0, 1)
         procs[victim].wait()
-    rows[-1]["known_gap"] = "process 0 dying mid-job still aborts the others (std::bad_cast)"
-    return {"ok": all(r["ok"] for r in rows if "known_gap" not in r), "cases": rows}
+    return {"ok": all(r["ok"] for r in rows), "cases": rows}
 
 
 def main() -> None:

@@ -12,8 +12,11 @@ backend. What each study does with the processes:
   processes' devices; gradients and objectives are summed across it, so every process takes
   the same step; process 0 writes the checkpoint and the results.
 
-A process count of 1 (no options, no cluster) never starts the runtime. ``docs/distributed.md``
-shows launches by hand, on Slurm, with ``mpirun`` and as a Kubernetes indexed Job.
+A process count of 1 (no options, no cluster) never starts the runtime. Faults (a process
+that never comes, a missing coordinator, a held port, a process lost mid-job) end every
+surviving process with one line instead of JAX's C++ abort (:func:`initialize`).
+``docs/distributed.md`` shows launches by hand, on Slurm, with ``mpirun`` and as a
+Kubernetes indexed Job, and the faults.
 """
 
 from __future__ import annotations
@@ -143,8 +146,9 @@ def initialize(
     (SIGABRT, a stack trace): a peer that never arrives or a coordinator that is not there
     (after ``timeout`` s), a coordinator port already held (at once, in process 0). Once
     joined, a peer that dies or hangs (silent for half the heartbeat timeout, at least
-    :data:`MIN_SILENCE_S` s) or a collective it broke ends every other process with one
-    line ``PROG: error: ...`` and exit status 1 (:func:`lost`).
+    :data:`MIN_SILENCE_S` s), a collective it broke, or process 0's death (JAX's runtime
+    then terminates, :func:`_catch_terminate`) ends every other process with one line
+    ``PROG: error: ...`` and exit status 1 (:func:`lost`).
     """
     _check(coordinator, num_processes, process_id)
     if isinstance(timeout, bool) or not isinstance(timeout, int) or timeout < 1:
@@ -315,3 +319,29 @@ def _start_watch(client, where: str, silence: int, prog: str) -> None:
                     lost(f"(process {i}: no sign of life for {silence} s: it died or hangs)")
 
     threading.Thread(target=run, name="rvdjax-peers", daemon=True).start()
+    _catch_terminate()
+
+
+_terminate = {}
+
+
+def _catch_terminate() -> None:
+    """Make C++'s ``std::terminate`` end the process with :func:`lost`'s line: when process 0
+    dies, JAX's client reports it at once through its fault callback, which cannot reach
+    Python (``_WithFaultCallback``) and terminates the process (SIGABRT) before the watch
+    thread notices. ``libstdc++``'s ``set_terminate``, through ``ctypes``; where that is not
+    there, nothing changes."""
+    import ctypes
+
+    try:
+        lib = ctypes.CDLL("libstdc++.so.6")
+        set_terminate = lib._ZSt13set_terminatePFvvE
+    except (OSError, AttributeError):  # pragma: no cover - another C++ runtime
+        return
+    handler = ctypes.CFUNCTYPE(None)(
+        lambda: lost("(JAX's runtime failed: process 0 and its coordination service are gone?)")
+    )
+    set_terminate.restype = ctypes.c_void_p
+    set_terminate.argtypes = [ctypes.CFUNCTYPE(None)]
+    set_terminate(handler)
+    _terminate["handler"] = handler  # kept alive for the process's life
