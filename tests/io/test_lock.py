@@ -82,3 +82,35 @@ def test_a_folder_that_cannot_hold_a_lock_is_one_line(tmp_path):
     with pytest.raises(lock.LockError, match="file/sub: cannot create the run folder: Not a dir"):
         with lock.hold(tmp_path / "file" / "sub"):
             pass
+
+
+def test_without_flock_the_record_decides(tmp_path, monkeypatch):
+    """A file system without locks (flock: ENOLCK): a record of a live process of this host
+    refuses, one of a dead process is taken over."""
+    import errno
+    import fcntl
+    import socket
+
+    def no_locks(fd, op):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(fcntl, "flock", no_locks)
+    out = tmp_path / "nolocks"
+    out.mkdir()
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    try:
+        for pid, refused in ((live.pid, True), (dead.pid, False)):
+            rec = {"pid": pid, "host": socket.gethostname(), "command": "other", "since": 0}
+            (out / lock.LOCK_NAME).write_text(json.dumps(rec))
+            if refused:
+                with pytest.raises(lock.LockError, match=f"in use by pid {pid} "):
+                    with lock.hold(out):
+                        pass
+            else:
+                with lock.hold(out) as h:
+                    assert h.stale.startswith(f"pid {pid} ")
+    finally:
+        live.kill()
+        live.wait()
