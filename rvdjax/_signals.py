@@ -178,8 +178,10 @@ def handling(report: Callable[[int], None]) -> Iterator[None]:
         stop.set()
         with contextlib.suppress(OSError):
             os.write(w, b"\0")
-        for s, h in old.items():
-            signal.signal(s, h if h is not None else signal.SIG_DFL)
+        for s, h in old.items():  # start-up's recording handler: Python's defaults again
+            if h is _handler or h is None:
+                h = signal.default_int_handler if s == signal.SIGINT else signal.SIG_DFL
+            signal.signal(s, h)
         signal.set_wakeup_fd(old_fd)
         sys.unraisablehook = old_hook
         thread.join(1.0)

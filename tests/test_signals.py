@@ -137,3 +137,18 @@ def test_signals_at_start_up_and_in_native_code_are_one_line(tmp_path):
     out, err = early.communicate(timeout=60)
     assert early.returncode == 143, err
     assert out == "" and err.count("\n") == 1 and "interrupted (SIGTERM)" in err, err
+
+
+def test_after_a_command_the_start_up_recorder_gives_way_to_the_defaults():
+    """The recording handler of start-up (defer_early) must not outlive the command: a
+    SIGTERM during the interpreter's exit (JAX's multi-process shutdown waits minutes) has to
+    stop the process, so the defaults come back."""
+    before = {s: signal.signal(s, _signals._handler) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        with _signals.handling(print):
+            assert signal.getsignal(signal.SIGTERM) is _signals._handler
+        assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        for s, h in before.items():
+            signal.signal(s, h)
