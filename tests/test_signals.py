@@ -127,6 +127,7 @@ def test_signals_at_start_up_and_in_native_code_are_one_line(tmp_path):
     time.sleep(0.3)
     early.send_signal(signal.SIGTERM)
     assert native.stdout.readline() == "started\n", native.communicate()
+    time.sleep(0.3)  # into the native call (a signal before it is raised by Python at once)
     t0 = time.perf_counter()
     native.send_signal(signal.SIGTERM)
     out, err = native.communicate(timeout=60)
