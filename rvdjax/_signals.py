@@ -29,6 +29,7 @@ __all__ = [
     "exit_status",
     "defer_early",
     "handling",
+    "acknowledge",
     "pending",
     "raise_if_pending",
 ]
