@@ -571,3 +571,23 @@ def test_the_loops_find_the_known_minimum_of_a_quadratic(monkeypatch, method):
     assert f1 < f0 and f1 - 1.0 < 1e-3 * (f0 - 1.0)
     vals = [r["objective"] for r in state.history["validation"]]
     assert state.best == min(vals) == pytest.approx(f1, rel=1e-12)
+
+
+def test_a_folder_another_run_holds_is_refused_before_anything_is_written(tmp_path):
+    """tune takes the run folder's lock (rvdjax.io.lock) before writing: a folder another
+    open file description holds (as another process would) is refused naming the holder,
+    and nothing but the lock file is there."""
+    import fcntl
+    import os
+
+    from rvdjax.io import lock
+
+    out = tmp_path / "busy"
+    out.mkdir()
+    record = {"pid": 4242, "host": "elsewhere", "command": "another tune", "since": 0}
+    (out / lock.LOCK_NAME).write_text(json.dumps(record))
+    with open(out / lock.LOCK_NAME) as f:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(lock.LockError, match=r"busy is in use by pid 4242 on elsewhere"):
+            tune.run(SCN, out=out, steps=1, quiet=True, plot=False)
+    assert os.listdir(out) == [lock.LOCK_NAME]
