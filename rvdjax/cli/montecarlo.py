@@ -37,7 +37,8 @@ def register(sub) -> argparse.ArgumentParser:
         "the sweep, computing only the new rollouts; another configuration in an existing "
         "--out directory is an error. Writes results.npz, rollouts.csv (one row per rollout), "
         "summary.json, envelope.npz and the figures envelope.png, hist_settling_time.png, "
-        "hist_delta_v.png and approach_3d.png.",
+        "hist_delta_v.png and approach_3d.png (with navigation.filter = ekf also anees.png, the "
+        "filter's consistency per window).",
     )
     add_scenario_args(p, "--set sim.horizon=10 (s)")
     p.add_argument(

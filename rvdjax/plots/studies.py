@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from rvdjax.plots.common import new_figure, save_figure
+from rvdjax.plots.navigation import anees_figure
 
 __all__ = ["montecarlo_figures", "learning_curve", "gain_history"]
 
@@ -27,7 +28,8 @@ def montecarlo_figures(
     envelope: Mapping[str, np.ndarray] | None,
     thresholds: Mapping[str, float],
 ) -> list[Path]:
-    """``envelope.png`` (if ``envelope``), ``hist_settling_time.png``, ``hist_delta_v.png``.
+    """``envelope.png`` (if ``envelope``), ``hist_settling_time.png``, ``hist_delta_v.png`` and,
+    with the navigation filter, ``anees.png``.
 
     ``summary``: the sweep's ``summary.json``; ``metrics``: its per-rollout arrays; ``failed``:
     rollouts excluded; ``thresholds``: ``dock_position``, ``dock_attitude``,
@@ -100,6 +102,9 @@ def montecarlo_figures(
     ax.set_title(f"delta-V ({note})", fontsize=9)
     written.append(directory / "hist_delta_v.png")
     save_figure(fig, written[-1], dpi=110)
+    if s.get("anees"):  # the navigation filter's consistency (rvdjax.plots.navigation)
+        written.append(directory / "anees.png")
+        anees_figure(s["anees"], written[-1], title=f"navigation filter consistency ({note})")
     return written
 
 

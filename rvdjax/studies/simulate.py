@@ -26,6 +26,7 @@ from rvdjax.io.atomic import atomic_write_json, atomic_write_npz
 from rvdjax.plots import FIGURES, save_all
 from rvdjax.plots.approach import approach_3d
 from rvdjax.plots.flight import flight_figure
+from rvdjax.plots.navigation import estimation_figure
 from rvdjax.sim import metrics, report
 from rvdjax.sim.closed_loop import TRAJECTORY_FIELDS
 from rvdjax.sim.resources import RECORD_VALUES, check_fits, trajectory_bytes
@@ -43,6 +44,7 @@ __all__ = [
 #: The 3-D approach figure and the actuators-and-speeds figure.
 APPROACH = "approach_3d.png"
 FLIGHT = "flight.png"
+NAVIGATION = "navigation.png"
 
 SLIDING_PHASE_NOTE = (
     "reach_time_bound is the fixed-time bound of the reaching phase only (every s_i reaches 0 "
@@ -132,7 +134,7 @@ def run(
     scn.save(os.path.join(outdir, "config.toml"))
     written = []
     if not figures:
-        for name in (*FIGURES, APPROACH, FLIGHT):
+        for name in (*FIGURES, APPROACH, FLIGHT, NAVIGATION):
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(os.path.join(outdir, name))
     else:
@@ -159,6 +161,15 @@ def run(
             title=f"actuators and port speed (docking time marked)\n{note}",
         )
         written += [APPROACH, FLIGHT]
+        if traj.nav is not None:  # what the navigation filter did
+            estimation_figure(
+                arrays["t"],
+                np.asarray(traj.nav.error),
+                np.asarray(traj.nav.std),
+                os.path.join(outdir, NAVIGATION),
+                title=f"navigation: estimation error against the filter's 3 sigma\n{note}",
+            )
+            written.append(NAVIGATION)
     t3 = time.perf_counter()
 
     dt = float(scn.sim.dt)

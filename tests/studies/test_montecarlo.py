@@ -939,7 +939,7 @@ def test_until_stops_once_decided_and_resumes_at_the_same_chunk(tmp_path):
             unchecked(loose, N, until=bad, **kw)
 
 
-def test_a_sweep_with_the_filter_reports_its_estimation_and_consistency(monkeypatch):
+def test_a_sweep_with_the_filter_reports_its_estimation_and_consistency(monkeypatch, tmp_path):
     """With navigation.filter = "ekf": per-rollout estimation metrics (``nav_*``, those of
     ``nav.navigator.estimation_metrics``) summarised in ``navigation``, and the NEES / NIS
     histories averaged per window in ``anees``, against NumPy over the returned arrays."""
@@ -968,5 +968,6 @@ def test_a_sweep_with_the_filter_reports_its_estimation_and_consistency(monkeypa
         m = (t >= 0.5) & (t < 1.0)
         cols = a[:, m][:, np.all(np.isfinite(a[:, m]), axis=0)]
         assert w[1]["anees"] == pytest.approx(cols.mean(), rel=1e-12)
+    assert "anees.png" in [p.name for p in montecarlo.plot(r, tmp_path)]
     ideal = montecarlo.run_montecarlo(SCN, CS, seed=SEED, chunk_size=CS, quiet=True, progress=False)
     assert "navigation" not in ideal.summary and "anees" not in ideal.summary
