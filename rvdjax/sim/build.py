@@ -465,13 +465,16 @@ def simulation(
     unless ``controller`` and ``params`` are given, e.g. from :func:`controller`).
 
     Warns when the sampled reaching law is outside its stability limit at t = 0
-    (``dt ks2 |s_i(0)|^(l2-1) > 2``, see ``rvdjax.control.smc``).
+    (``dt ks2 |s_i(0)|^(l2-1) > 2``, see ``rvdjax.control.smc``), and when the navigation
+    filter's camera cannot see down to the docking threshold.
     """
     dtype = resolve_dtype(scn.sim.dtype)
     controller = _smc(scn) if controller is None else controller
     params = smc_params(scn, dtype) if params is None else params
     if warn and scn.sim.mode == "sampled":
         _warn_sampled_limit(scn)
+    if warn:
+        _warn_blind_camera(scn)
     return Simulation(
         plant=plant_params(scn, dtype),
         x0=initial_state(scn, dtype),
@@ -492,6 +495,22 @@ def simulation(
         mode=scn.sim.mode,
         nav=navigation(scn, dtype),
     )
+
+
+def _warn_blind_camera(scn: Scenario) -> None:
+    """With the navigation filter, a camera whose range floor is above the docking threshold
+    sees nothing at the end of the approach: the filter propagates blind to contact (the
+    camera sits at the chaser's port, the markers at the target's: range = port distance)."""
+    n, cr = scn.navigation, scn.criteria
+    if n.filter != "ideal" and n.camera_range[0] > cr.dock_position:
+        warnings.warn(
+            f"navigation.camera_range starts at {n.camera_range[0]:g} m, above "
+            f"criteria.dock_position = {cr.dock_position:g} m: the camera sees nothing over "
+            f"the last {n.camera_range[0]:g} m of the approach and the filter propagates blind "
+            "to contact; set navigation.camera_range = [0, ...] for a sensor that sees down "
+            "to contact",
+            stacklevel=3,
+        )
 
 
 def _warn_sampled_limit(scn: Scenario) -> None:

@@ -4,6 +4,8 @@ and the EKF, and the paper scenario docks on the filter's estimate, finite in fl
 float32; gradients through it match central differences; the boundary refuses the filter
 in continuous mode."""
 
+import warnings
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -29,6 +31,17 @@ def test_ideal_navigation_builds_no_filter():
     sim = build.simulation(Scenario())
     assert sim.nav is None
     assert Scenario().with_overrides(EKF).ideal().navigation.filter == "ideal"
+
+
+def test_a_camera_blind_before_docking_says_so():
+    """The default camera's range starts at 0.3 m, above the 0.1 m docking threshold: the
+    filter would propagate blind to contact, and building the simulation warns; a camera that
+    sees down to contact does not."""
+    with pytest.warns(UserWarning, match=r"camera_range starts at 0\.3 m.*blind to contact"):
+        build.simulation(Scenario().with_overrides(['navigation.filter="ekf"']))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        build.simulation(Scenario().with_overrides(EKF))
 
 
 def test_the_filter_needs_the_sampled_loop():
