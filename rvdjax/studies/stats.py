@@ -33,6 +33,7 @@ __all__ = [
     "success_upper_bound",
     "runs_to_show",
     "success_confidence",
+    "success_verdict",
     "chi2_quantile",
     "anees_bounds",
     "anees_windows",
@@ -293,7 +294,6 @@ def success_confidence(k: int, n: int, target: float, confidence: float) -> dict
     if n == 0:
         return {"k": 0, "n": 0, "target": target, "confidence": confidence, "verdict": "no runs"}
     lower, upper = success_lower_bound(k, n, confidence), success_upper_bound(k, n, confidence)
-    verdict = "shown" if lower >= target else "not met" if upper < target else "open"
     return {
         "k": k,
         "n": n,
@@ -303,9 +303,21 @@ def success_confidence(k: int, n: int, target: float, confidence: float) -> dict
         "confidence": confidence,
         "lower": lower,
         "upper": upper,
-        "verdict": verdict,
+        "verdict": _verdict(lower, upper, target),
         "more_runs_without_failure": runs_to_show(k, n, target, confidence),
     }
+
+
+def _verdict(lower: float, upper: float, target: float) -> str:
+    return "shown" if lower >= target else "not met" if upper < target else "open"
+
+
+def success_verdict(k: int, n: int, target: float, confidence: float) -> str:
+    """``"shown"`` (the lower bound at ``confidence`` reaches ``target``), ``"not met"`` (the
+    upper bound is below it) or ``"open"`` for ``k`` successes in ``n >= 1`` runs: the
+    verdict of :func:`success_confidence` alone."""
+    lower, upper = success_lower_bound(k, n, confidence), success_upper_bound(k, n, confidence)
+    return _verdict(lower, upper, target)
 
 
 def chi2_quantile(p: float, k: float) -> float:

@@ -60,7 +60,7 @@ from rvdjax.studies.montecarlo.summary import (
     summarize,
 )
 from rvdjax.studies.progress import log, progress_bar
-from rvdjax.studies.stats import anees_windows, success_confidence
+from rvdjax.studies.stats import anees_windows, success_verdict
 
 __all__ = [
     "MonteCarloResult",
@@ -138,8 +138,8 @@ def _until_verdict(successes: dict[int, int], bounds, c: int, until) -> str | No
     if c == 0:
         return None
     k, n = sum(successes[i] for i in range(c)), bounds[c - 1][1]
-    v = success_confidence(k, n, until[0], until[1])["verdict"]
-    return v if v in ("shown", "not met") else None
+    v = success_verdict(k, n, until[0], until[1])
+    return None if v == "open" else v
 
 
 #: Most chunks a sweep may have (each is a file and a manifest entry).
@@ -342,7 +342,8 @@ def run_montecarlo(
                 if path.exists():
                     store.check_chunk_hash(path, manifest["chunks"][c])
                     res = store.load_chunk(path, chash, c, *bounds[c])  # verify, never trust
-                    successes[c] = _successes(res, scn)
+                    if until is not None:
+                        successes[c] = _successes(res, scn)
                     done.add(c)
             if pidx == 0:
                 store.update_manifest(outdir, manifest)
@@ -373,7 +374,8 @@ def run_montecarlo(
                 tc = time.perf_counter()
                 res = run_chunk(run, s, base_key, lo, hi, padded)
                 chunk_wall.append(time.perf_counter() - tc)
-                successes[c] = _successes(res, scn)
+                if until is not None:
+                    successes[c] = _successes(res, scn)
                 if outdir is not None:
                     store.save_chunk(outdir / store.chunk_name(c), res, chash, c)
                     if pidx == 0:
